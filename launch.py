@@ -7,20 +7,18 @@
   python launch.py SCENARIO --role agent:1 --run-id ID --listen tcp/127.0.0.1:7448 --connect ...
 
 Exit status: 0 success, 1 runtime failure (a process died, peers not found), 2 bad
-scenario or flag, 130 interrupted.
+scenario or flag, 128 + N stopped by signal N (130: Ctrl-C).
 """
 
 from __future__ import annotations
 
 import argparse
 import sys
-import time
 from pathlib import Path
 
-from broker_free_sim import faults as faults_mod
 from broker_free_sim import scenario as scenario_mod
-from broker_free_sim.formation import GRAPHS, PATTERNS
-from broker_free_sim.scenario import MODES, ScenarioError
+from broker_free_sim.scenario import ScenarioError
+from runtime import cli
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -47,82 +45,42 @@ def build_parser() -> argparse.ArgumentParser:
                    help="seconds to wait for the peers before tick 0 (default 30)")
     d.add_argument("--expect-logger", action="store_true",
                    help="plant role: wait for a logger role before tick 0")
-    g = p.add_argument_group("scenario overrides")
-    g.add_argument("--duration", type=float, help="simulated seconds")
-    g.add_argument("--seed", type=int, help="run seed (every random draw derives from it)")
-    g.add_argument("--particles", type=int, help="particles per swarm")
-    g.add_argument("--generations", type=int, help="PSO generations per control step")
-    g.add_argument("--robots", type=int,
-                   help="number of robots; starts them on their formation slots (named pattern)")
-    g.add_argument("--formation", choices=PATTERNS, help="named formation pattern")
-    g.add_argument("--graph", choices=GRAPHS, help="neighbour graph")
-    g.add_argument("--mode", choices=MODES, help="exchange mode: sync (wait for every neighbour's "
-                   "particle, bounded by the timeout), async (never wait), realtime (wall-clock plant)")
-    f = p.add_argument_group("communication faults (robot-to-robot links; seeded, reproducible)")
-    faults_mod.add_fault_arguments(f)
-    a = p.add_argument_group("agent failures and real time (distributed runtime)")
-    a.add_argument("--kill", action="append", metavar="ROBOT@T",
-                   help="SIGKILL robot ROBOT's agent at simulated time T s (repeatable)")
-    a.add_argument("--restart", action="append", metavar="ROBOT@T",
-                   help="start robot ROBOT's agent again at simulated time T s (repeatable)")
-    a.add_argument("--speed", type=float, help="realtime mode: wall-clock speed-up of the plant (default 1)")
-    a.add_argument("--compute-budget", type=float, metavar="S",
-                   help="realtime mode: agents' compute budget per tick, s (default 0.8 dt / speed)")
+    cli.add_scenario_flags(p)
     return p
-
-
-FLAG_OF_FIELD = {"duration": "duration", "seed": "seed", "swarm.particles": "particles",
-                 "swarm.generations": "generations", "robots.count": "robots", "network.speed": "speed",
-                 "network.compute_budget": "compute_budget"}
-
-
-def overrides(args) -> dict:
-    ov = {k: getattr(args, k) for k in ("duration", "seed", "particles", "generations", "robots",
-                                        "formation", "graph", "mode", "kill", "restart", "speed",
-                                        "compute_budget")}
-    return {**ov, **faults_mod.fault_flags(args)}
-
-
-def default_out_dir(name: str) -> Path:
-    base = Path("runs") / f"{name}-{time.strftime('%Y%m%d-%H%M%S')}"
-    out, n = base, 1
-    while out.exists():
-        n += 1
-        out = base.with_name(f"{base.name}-{n}")
-    return out
 
 
 def main(argv=None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
-    try:
-        sc = scenario_mod.load(args.scenario, overrides(args))
-    except ScenarioError as e:
-        flag = (FLAG_OF_FIELD.get(e.field) or faults_mod.flag_of_field(e.field)
-                or {"network.kill": "kill", "network.restart": "restart"}.get(e.field.split("[")[0]))
-        dest = {"partition": "partitions"}.get(flag, flag)
-        given = (f" (set by --{flag.replace('_', '-')})" if flag and getattr(args, dest, None) is not None
-                 else "")
-        print(f"launch.py: error: {e}{given}", file=sys.stderr)
-        return 2
-    out = args.out or default_out_dir(sc.name)
-    record = None if args.no_record else (args.record or out / "run.rrd")
     if args.ready_timeout <= 0:
         parser.error("--ready-timeout must be > 0")
+    try:
+        sc = scenario_mod.load(args.scenario, cli.overrides(args))
+    except ScenarioError as e:
+        print(f"launch.py: error: {cli.describe(e, args)}", file=sys.stderr)
+        return 2
+    out = args.out or cli.default_out_dir(sc.name)
+    record = None if args.no_record else (args.record or out / "run.rrd")
     if args.role:
         return run_one_role(parser, args, sc, out, record)
     if args.inprocess:
-        from runtime.inprocess import run_inprocess
-        if sc.network.mode == "realtime":
-            parser.error("realtime mode runs the plant on the wall clock: drop --inprocess")
-        try:
-            run_inprocess(sc, out, quiet=args.quiet, record=record)
-        except KeyboardInterrupt:
-            print(f"\ninterrupted; outputs of the completed ticks are in {out}", file=sys.stderr)
-            return 130
-        return 0
+        return run_inprocess(parser, sc, out, args.quiet, record)
     from runtime.launcher import run_distributed
     return run_distributed(sc, out, quiet=args.quiet, record=record, ready_timeout=args.ready_timeout)
+
+
+def run_inprocess(parser, sc, out: Path, quiet: bool, record) -> int:
+    from runtime.inprocess import run_inprocess
+    from runtime.signals import Shutdown, shutdown_on_signals
+    if sc.network.mode == "realtime":
+        parser.error("realtime mode runs the plant on the wall clock: drop --inprocess")
+    try:
+        with shutdown_on_signals():  # Ctrl-C and SIGTERM: stop after writing the completed ticks
+            run_inprocess(sc, out, quiet=quiet, record=record)
+    except Shutdown as e:
+        print(f"\nlaunch.py: {e}: outputs of the completed ticks are in {out}", file=sys.stderr)
+        return 128 + e.signum
+    return 0
 
 
 def run_one_role(parser, args, sc, out: Path, record) -> int:

@@ -2,29 +2,24 @@
 
 `Agent.control_step` is a generator, the one piece of agent code both runtimes run.
 It yields each generation's global best (a `Best` to publish) and is sent back the
-neighbours' `Best` messages that arrived; when done it returns the `Control`. Which
-messages it is sent, and how long to wait for them, is the runtime's business:
+neighbours' `Best` messages that arrived; when done it returns the `Control`.
+`run_steps` drives the steps of one or more agents in lockstep; which messages each
+is sent, and how long to wait for them, is the runtime's `exchange`:
 
-    step = agent.control_step(tick, pose)
-    best = next(step)
-    while True:
-        publish(best)
-        received = <neighbours' bests of (tick, best.generation), as the mode allows>
-        try: best = step.send(received)
-        except StopIteration as done: control = done.value; break
+    controls = run_steps({j: agent.control_step(tick, pose)}, exchange)
 """
 
 from __future__ import annotations
 
 import time
-from typing import Callable, Generator, Iterable
+from typing import Callable, Generator, Iterable, Mapping
 
 import numpy as np
 
 from agents import cpso
 from broker_free_sim.model import rollout, shift_plan
 from broker_free_sim.scenario import Scenario
-from broker_free_sim.wire import Best, Control, Telemetry
+from broker_free_sim.messages import Best, Control
 
 
 def robot_rng(seed: int, robot: int) -> np.random.Generator:
@@ -141,14 +136,35 @@ class Agent:
         self.sent += 1
         return Best(self.robot, self.tick, generation, pose, plan, cost, final, self.seq)
 
-    def telemetry(self, tick: int, wait_s: float, inbox, rejected: int = 0) -> Telemetry:
-        """This tick's telemetry; takes (and resets) the inbox's per-link counts."""
+    def report(self, tick: int) -> dict:
+        """What this agent tells of its last control step: Telemetry's fields that are its own."""
         every = self.scenario.recording.particles_every
         endpoints = np.zeros((0, 2))
         if every and tick % every == 0 and self.swarm is not None:
             endpoints = rollout(self._pose, self.swarm.positions(), self.scenario.mpc.prediction_dt)[:, -1, :2]
-        counts = inbox.counts()
-        inbox.reset_counts()
-        return Telemetry(self.robot, tick, self.last_costs, self.last_spreads, self.compute_s, wait_s,
-                         sent=self.sent, rejected=rejected, age=np.asarray(self.neighbour_ages(), np.int64),
-                         endpoints=np.ascontiguousarray(endpoints), **counts)
+        return {"robot": self.robot, "tick": tick, "best_cost": self.last_costs, "spread": self.last_spreads,
+                "compute_s": self.compute_s, "sent": self.sent,
+                "age": np.asarray(self.neighbour_ages(), np.int64), "endpoints": np.ascontiguousarray(endpoints)}
+
+
+Step = Generator[Best, "Iterable[Best] | None", Control]
+
+
+def run_steps(steps: Mapping[int, Step], exchange: Callable[[dict[int, Best]], dict]) -> dict[int, Control]:
+    """Drive control steps in lockstep until each returns its Control.
+
+    Every round, exchange({robot: best}) publishes those bests and returns, per robot, the
+    neighbours' bests it is sent back (ignored after a final best).
+    """
+    pending = {j: next(step) for j, step in steps.items()}
+    controls: dict[int, Control] = {}
+    while pending:
+        received = exchange(pending)
+        following = {}
+        for j, best in pending.items():
+            try:
+                following[j] = steps[j].send(None if best.final else received[j])
+            except StopIteration as done:
+                controls[j] = done.value
+        pending = following
+    return controls

@@ -47,8 +47,8 @@ def main(argv=None) -> int:
     print(f"Zenoh one-way latency (median, half round trip): {one_way * 1e6:.0f} us")
     cases = [("paper_triangle", scenario.load(None, {"duration": a.duration}), "complete")]
     for n in a.rings:
-        cases.append((f"ring{n}", scenario.load(None, {"duration": a.duration, "robots": n, "graph": "ring",
-                                                        "formation": "polygon"}), "ring"))
+        cases.append((f"ring{n}", scenario.load(None, {"duration": a.duration, "robots.count": n, "graph.kind": "ring",
+                                                        "formation.pattern": "polygon"}), "ring"))
     header = (f"{'scenario':16}{'robots':>7}{'round ms':>10}{'step med':>10}{'p95':>8}{'compute':>9}"
               f"{'wait':>8}{'rtf':>7}{'step/G*round':>14}{'inproc ms':>11}{'dist/inproc':>12}")
     rows = []
@@ -66,7 +66,7 @@ def main(argv=None) -> int:
         sc = cases[0][1]
         t0 = time.perf_counter()
         with_rec = distributed(sc, record=True)
-        print(f"paper_triangle real-time factor: {json.loads(json.dumps(with_rec))['real_time_factor']:.2f}x "
+        print(f"paper_triangle real-time factor: {with_rec['real_time_factor']:.2f}x "
               f"with recording (wall {time.perf_counter() - t0:.1f} s incl. start-up)")
     return 0
 

@@ -51,7 +51,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from broker_free_sim import scenario as scenario_mod  # noqa: E402
 from broker_free_sim.validation import ScenarioError  # noqa: E402
-from launch import default_out_dir  # noqa: E402
+from runtime.cli import default_out_dir  # noqa: E402
 
 PROG = "faults.py"
 RUNTIMES = ("inprocess", "distributed")
@@ -145,11 +145,12 @@ def grid(drops, delays, seeds) -> list[Point]:
 
 def load_scenarios(args, points: list[Point]) -> dict[Point, dict]:
     """Each point's validated scenario tables (Scenario.source); ScenarioError on a bad one."""
-    common = {"duration": args.duration, "particles": args.particles, "generations": args.generations,
-              "mode": args.mode}
+    common = {"duration": args.duration, "swarm.particles": args.particles, "swarm.generations": args.generations,
+              "network.mode": args.mode}
     sources = {}
     for pt in points:
-        sc = scenario_mod.load(args.scenario, {**common, "seed": pt.seed, "drop": pt.drop, "delay_ms": pt.delay_ms})
+        sc = scenario_mod.load(args.scenario, {**common, "seed": pt.seed, "network.faults.drop": pt.drop,
+                                               "network.faults.delay": pt.delay_ms / 1000.0})
         sources[pt] = sc.source
     return sources
 

@@ -42,8 +42,8 @@ def main(argv=None) -> int:
     p.add_argument("--particles", type=int)
     p.add_argument("--generations", type=int)
     a = p.parse_args(argv)
-    sc = scenario.load(a.scenario, {"duration": a.duration, "particles": a.particles,
-                                    "generations": a.generations})
+    sc = scenario.load(a.scenario, {"duration": a.duration, "swarm.particles": a.particles,
+                                    "swarm.generations": a.generations})
     r = measure(sc)
     print(f"{sc.name}: {sc.robots} robots x {sc.swarm.particles} particles x {sc.swarm.generations} "
           f"generations, {sc.ticks} ticks, in-process")

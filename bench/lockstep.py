@@ -23,11 +23,12 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 
 def _peer(idx, n, neighbours, endpoints, rounds, run_id, results, pingpong):
-    from broker_free_sim import scenario, wire
+    from broker_free_sim import scenario
+    from broker_free_sim.messages import Best
     from broker_free_sim.exchange import Inbox
     from runtime.node import Node
 
-    sc = scenario.load(None, {"robots": n, "graph": "complete", "generations": 100_000})
+    sc = scenario.load(None, {"robots.count": n, "graph.kind": "complete", "swarm.generations": 100_000})
     with Node(sc, run_id, endpoints[idx], endpoints[:idx]) as node:
         bus = node.bus
         for i in neighbours:
@@ -40,35 +41,35 @@ def _peer(idx, n, neighbours, endpoints, rounds, run_id, results, pingpong):
         plan = np.zeros(2 * (sc.mpc.horizon - 1))
         pose = np.zeros(3)
 
-        def one_round(r, wait_for):
-            node.publish(f"best/{idx}", wire.Best(idx, 0, r, pose, plan, 0.0, False, r + 1))
-            while inbox.waiting_for((0, r)) and wait_for:
-                got = node.next_message(1.0)
-                if got is not None:
-                    inbox.offer(got[1])
+        def offer(key, msg):
+            inbox.offer(msg)
+
+        def receive(r):  # bounded: a peer that died ends the benchmark, not the machine
+            if not node.pump_until(offer, lambda: not inbox.waiting_for((0, r)), time.monotonic() + 30.0):
+                raise RuntimeError(f"peer {idx}: round {r} not complete within 30 s")
             inbox.take((0, r))
+
+        def one_round(r):
+            node.publish(Best(idx, 0, r, pose, plan, 0.0, False, r + 1))
+            receive(r)
 
         if pingpong:  # peers 0 and 1 only: 0 sends, 1 echoes
             times = []
             for r in range(rounds):
                 t0 = time.perf_counter()
                 if idx == 0:
-                    one_round(r, True)
+                    one_round(r)
                     times.append(time.perf_counter() - t0)
                 else:
-                    while inbox.waiting_for((0, r)):
-                        got = node.next_message(1.0)
-                        if got is not None:
-                            inbox.offer(got[1])
-                    inbox.take((0, r))
-                    node.publish(f"best/{idx}", wire.Best(idx, 0, r, pose, plan, 0.0, False, r + 1))
+                    receive(r)
+                    node.publish(Best(idx, 0, r, pose, plan, 0.0, False, r + 1))
             results.put((idx, np.median(times) / 2 if times else None))
         else:
             for r in range(20):  # warm-up rounds
-                one_round(r, True)
+                one_round(r)
             t0 = time.perf_counter()
             for r in range(20, 20 + rounds):
-                one_round(r, True)
+                one_round(r)
             results.put((idx, (time.perf_counter() - t0) / rounds))
         time.sleep(0.3)  # keep the session until the others are done with it
 
@@ -77,7 +78,7 @@ def measure(peers: int, rounds: int, graph: str = "complete", pingpong: bool = F
     """Seconds per lockstep round (mean over peers), or the one-way latency with pingpong."""
     from broker_free_sim.formation import graph_neighbours
     from runtime.launcher import free_ports
-    from runtime.node import configure_zenoh_runtime
+    from runtime.transport import configure_zenoh_runtime
 
     configure_zenoh_runtime()  # the same thread pools as a run's peers
 

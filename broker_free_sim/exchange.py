@@ -14,9 +14,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from broker_free_sim.wire import Best
-
-LINK_COUNTS = ("received", "dropped", "late", "missed")  # per link and tick, in Telemetry
+from broker_free_sim.messages import LINK_COUNTS, Best, Telemetry
 
 
 class Inbox:
@@ -116,12 +114,21 @@ class Inbox:
             out.extend(ready)
         return out
 
-    def counts(self) -> dict:
-        """Per-link counters since the last reset, as arrays indexed like `neighbours`."""
-        return {"neighbours": np.asarray(self.neighbours, np.int64),
-                **{name: np.asarray(getattr(self, name), np.int64) for name in LINK_COUNTS}}
+    def take_counts(self) -> dict:
+        """The per-link counters since the last call (Telemetry's fields), indexed like
+        `neighbours`, and zero them."""
+        counts = {"neighbours": np.asarray(self.neighbours, np.int64),
+                  **{name: np.asarray(getattr(self, name), np.int64) for name in LINK_COUNTS}}
+        self.reset_counts()
+        return counts
 
     def reset_counts(self) -> None:
         """Zero the per-link counters (plain lists: they are incremented on the hot path)."""
         for name in LINK_COUNTS:
             setattr(self, name, [0] * len(self.neighbours))
+
+
+def telemetry(report: dict, inbox: Inbox, wait_s: float, rejected: int = 0) -> Telemetry:
+    """A tick's Telemetry: what the agent reports of its step (Agent.report) and its
+    inbox's per-link counts, which this takes."""
+    return Telemetry(**report, wait_s=wait_s, rejected=rejected, **inbox.take_counts())

@@ -31,10 +31,8 @@ cuts, for t0 <= t < t1 (t the simulated time of the message's tick), every link 
 robots of different groups, in both directions. Links within a group, and every link of
 a robot named in no group, are untouched. Robots may belong to one group only.
 
-Command-line flags (`add_fault_arguments`) override the scenario's [network.faults] keys
-before validation, so a bad flag is reported under its field: --delay MS, --jitter MS,
---jitter-distribution D, --drop P, --burst P_ENTER P_EXIT, --partition SPEC (repeatable;
-the flags' partitions replace the scenario's list).
+Command-line flags set these keys before validation (see runtime/cli.py), so a bad flag
+is reported under its field.
 
 Message seq: the sender numbers its messages 1, 2, 3, ...; message seq takes its draws
 from position seq of its link's stream, whatever messages were seen before it. A seq not
@@ -45,7 +43,6 @@ counters go on). A transport that reorders messages would therefore be read as r
 
 from __future__ import annotations
 
-import copy
 import math
 import re
 from dataclasses import dataclass
@@ -55,7 +52,6 @@ import numpy as np
 from broker_free_sim.validation import ScenarioError, Table
 
 JITTER_DISTRIBUTIONS = ("uniform", "normal", "exponential")
-REASONS = ("drop", "burst", "partition")
 BLOCK = 1024  # messages drawn ahead at a time, per link
 _DRAWS = 4  # uniforms per message: drop, burst chain, jitter a, jitter b (normal only)
 _PARAM_KEYS = ("delay", "jitter", "jitter_distribution", "drop", "burst")
@@ -222,62 +218,6 @@ def parse_partition(text: str, robots: int, field: str = "partition") -> Partiti
     return Partition(tuple(groups), t0, t1)
 
 
-# ---------------------------------------------------------------- command line
-
-_FLAG_OF_FIELD = {"network.faults.delay": "delay", "network.faults.jitter": "jitter",
-                  "network.faults.jitter_distribution": "jitter-distribution",
-                  "network.faults.drop": "drop", "network.faults.burst": "burst",
-                  "network.faults.partitions": "partition"}
-
-
-def add_fault_arguments(parser) -> None:
-    """Add the fault flags to an argparse parser or argument group."""
-    parser.add_argument("--delay", type=float, metavar="MS", help="fixed delay of every robot-to-robot link, ms")
-    parser.add_argument("--jitter", type=float, metavar="MS", help="jitter added to the delay, ms")
-    parser.add_argument("--jitter-distribution", choices=JITTER_DISTRIBUTIONS,
-                        help="uniform on [0, jitter], |N(0, jitter)|, or exponential of mean jitter")
-    parser.add_argument("--drop", type=float, metavar="P", help="independent loss probability per message")
-    parser.add_argument("--burst", type=float, nargs=2, metavar=("P_ENTER", "P_EXIT"),
-                        help="Gilbert-Elliott burst loss: good->bad and bad->good probabilities per message")
-    parser.add_argument("--partition", action="append", dest="partitions", metavar="SPEC",
-                        help="cut links between groups in a time window, e.g. '0,1|2@10-20' "
-                             "(robots {0,1} and {2} for 10 <= t < 20 s); repeatable, replaces the scenario's")
-
-
-def fault_flags(args) -> dict:
-    """The keyword arguments of apply_fault_flags from parsed add_fault_arguments flags."""
-    return {"delay_ms": getattr(args, "delay", None), "jitter_ms": getattr(args, "jitter", None),
-            "jitter_distribution": getattr(args, "jitter_distribution", None),
-            "drop": getattr(args, "drop", None), "burst": getattr(args, "burst", None),
-            "partitions": getattr(args, "partitions", None)}
-
-
-def apply_fault_flags(raw: dict, delay_ms=None, jitter_ms=None, drop=None, burst=None, partitions=None,
-                      jitter_distribution=None) -> dict:
-    """A copy of the raw scenario with the given flags written into [network.faults] (ms -> s)."""
-    raw = copy.deepcopy(raw)
-    given = {"delay": _seconds(delay_ms), "jitter": _seconds(jitter_ms), "jitter_distribution": jitter_distribution,
-             "drop": drop, "burst": list(burst) if isinstance(burst, (list, tuple)) else burst,
-             "partitions": list(partitions) if isinstance(partitions, (list, tuple)) else partitions}
-    given = {k: v for k, v in given.items() if v is not None}
-    if not given:
-        return raw
-    net = raw.setdefault("network", {})
-    faults = net.setdefault("faults", {}) if isinstance(net, dict) else None
-    if isinstance(faults, dict):  # otherwise validation reports the table itself
-        faults.update(given)
-    return raw
-
-
-def flag_of_field(field: str) -> str | None:
-    """The flag that sets a fault field, e.g. 'network.faults.partitions[1]' -> 'partition'."""
-    return _FLAG_OF_FIELD.get(field.split("[")[0])
-
-
-def _seconds(ms):
-    return ms / 1000.0 if isinstance(ms, (int, float)) and not isinstance(ms, bool) else ms
-
-
 # ---------------------------------------------------------------- the model
 
 
@@ -433,3 +373,23 @@ def lag_generations(delay_s: float, generation_s: float) -> int:
     n = delay_s / generation_s
     r = round(n)
     return int(r) if abs(n - r) <= 1e-9 * max(1.0, r) else math.ceil(n)  # 0.07 / 0.01 is 7.000000000000001
+
+
+class FailureSchedule:
+    """The scenario's agent kills and restarts (process faults), taken as simulated time
+    reaches them, and the log of agent events (killed, restarted, lost, joined)."""
+
+    def __init__(self, network):
+        self.pending = sorted([(t, "kill", j) for j, t in network.kill] + [(t, "restart", j) for j, t in network.restart])
+        self.events: list[dict] = []
+
+    def run(self, tick: int, t: float, act) -> None:
+        """Carry out what is due by time t: act("kill" | "restart", robot) -> whether it happened."""
+        while self.pending and self.pending[0][0] <= t + 1e-9:
+            _, what, robot = self.pending.pop(0)
+            if act(what, robot):
+                self.note(robot, "killed" if what == "kill" else "restarted", tick, t)
+
+    def note(self, robot: int, event: str, tick: int, t: float) -> None:
+        """One entry of summary.json's agent_events."""
+        self.events.append({"robot": robot, "event": event, "tick": tick, "t": round(t, 9)})

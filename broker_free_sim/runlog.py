@@ -1,19 +1,16 @@
-"""What a run leaves behind: metrics.csv (a row per tick), summary.json, the summary table,
-and the progress bar shown while it runs. Shared by both runtimes."""
+"""What a run leaves behind: metrics.csv (a row per tick) and summary.json. Shared by both runtimes."""
 
 from __future__ import annotations
 
 import csv
 import json
-import sys
 import time
 from pathlib import Path
 
 import numpy as np
 
-from broker_free_sim.exchange import LINK_COUNTS
+from broker_free_sim.messages import LINK_COUNTS, Metrics
 from broker_free_sim.scenario import Scenario
-from broker_free_sim.wire import Metrics
 
 
 class RunLog:
@@ -37,8 +34,9 @@ class RunLog:
             self._writer = csv.writer(self._stream)
             self._writer.writerow(self.header)
 
-    def add(self, metrics: Metrics, poses: np.ndarray, applied: np.ndarray) -> None:
-        per_robot = np.column_stack([poses, applied]).ravel().tolist()
+    def add(self, metrics: Metrics) -> None:
+        """The row of one tick's record (the plant's Metrics)."""
+        per_robot = np.column_stack([metrics.poses, metrics.inputs]).ravel().tolist()
         row = [metrics.tick, metrics.t, metrics.e_T, metrics.e_F] + per_robot
         self.rows.append(row)
         if self._writer is not None:
@@ -72,11 +70,6 @@ class RunLog:
             return {"initial": None, "max": None, "mean_last_half": None, "final": None}
         return {"initial": float(x[0]), "max": float(x.max()),
                 "mean_last_half": float(x[len(x) // 2:].mean()), "final": float(x[-1])}
-
-
-def agent_event(robot: int, what: str, tick: int, t: float) -> dict:
-    """One entry of summary.json's agent_events: killed, lost, restarted, joined."""
-    return {"robot": robot, "event": what, "tick": tick, "t": round(t, 9)}
 
 
 def _csv_row(r) -> list:
@@ -118,57 +111,8 @@ def write_outputs(out_dir: Path, log: RunLog, summary_dict: dict) -> None:
     (out_dir / "summary.json").write_text(json.dumps(summary_dict, indent=2) + "\n")
 
 
-def summary_table(s: dict) -> str:
-    """A short human summary of a run."""
-    def f(x, unit=""):
-        return "-" if x is None else f"{x:.4g}{unit}"
-    te, fe = s["tracking_error"], s["formation_error"]
-    lines = [
-        f"{s['scenario']}  ({s['runtime']}, {s['mode']}, {s['robots']} robots, seed {s['seed']})",
-        f"  ticks {s['ticks']}  simulated {f(s['duration_s'], ' s')}  wall {f(s['wall_time_s'], ' s')}"
-        f"  real-time factor {f(s['real_time_factor'], 'x')}",
-        f"  step time median {f(s['step_time_ms']['median'], ' ms')}  p95 {f(s['step_time_ms']['p95'], ' ms')}",
-        f"  {'':18}{'initial':>10}{'max':>10}{'mean 2nd half':>15}{'final':>10}",
-    ]
-    for label, e in (("tracking e_T [m]", te), ("formation e_F [m]", fe)):
-        lines.append(f"  {label:18}{f(e['initial']):>10}{f(e['max']):>10}{f(e['mean_last_half']):>15}{f(e['final']):>10}")
-    if "messages" in s:
-        m = s["messages"]
-        lines.append("  messages " + "  ".join(f"{k} {v}" for k, v in m.items() if isinstance(v, int)))
-    return "\n".join(lines)
-
-
-class Progress:
-    """A one-line progress bar on stderr; silent when disabled or stderr is not a TTY."""
-
-    def __init__(self, total: int, enabled: bool = True, label: str = ""):
-        self.total, self.label = max(total, 1), label
-        self.enabled = enabled and sys.stderr.isatty()
-        self.start = time.perf_counter()
-        self.last = 0.0
-
-    def update(self, done: int, note: str = "") -> None:
-        if not self.enabled:
-            return
-        now = time.perf_counter()
-        if now - self.last < 0.1 and done < self.total:
-            return
-        self.last = now
-        frac = done / self.total
-        bar = "#" * int(30 * frac)
-        sys.stderr.write(f"\r{self.label} [{bar:<30}] {100 * frac:5.1f}% {done}/{self.total} {note}\033[K")
-        sys.stderr.flush()
-
-    def close(self) -> None:
-        if self.enabled:
-            sys.stderr.write("\n")
-            sys.stderr.flush()
-
-
 class TelemetryLog:
     """Aggregates agents' telemetry: time split per step and message counts per link."""
-
-    COUNTS = LINK_COUNTS
 
     def __init__(self):
         self.compute_s: list[float] = []
@@ -187,14 +131,14 @@ class TelemetryLog:
         self.rejected += int(tel.rejected)
         self.ticks_seen[tel.robot] = max(tel.tick, self.ticks_seen.get(tel.robot, -1))
         for k, sender in enumerate(tel.neighbours.tolist()):
-            link = self.links.setdefault(f"{sender}->{tel.robot}", dict.fromkeys(self.COUNTS + ("max_age",), 0))
-            for name in self.COUNTS:
+            link = self.links.setdefault(f"{sender}->{tel.robot}", dict.fromkeys(LINK_COUNTS + ("max_age",), 0))
+            for name in LINK_COUNTS:
                 link[name] += int(getattr(tel, name)[k])
             link["max_age"] = max(link["max_age"], int(tel.age[k]))  # ticks, of the plan used
 
     def messages(self, extra_rejected: int = 0) -> dict:
         total = {"sent": self.sent}
-        for name in self.COUNTS:
+        for name in LINK_COUNTS:
             total[name] = sum(link[name] for link in self.links.values())
         total["rejected"] = self.rejected + extra_rejected
         links = {name: {"sent": self.sent_by.get(int(name.split("->")[0]), 0), **c}

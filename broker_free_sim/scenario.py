@@ -64,10 +64,6 @@ class Network:
     def budget(self, dt: float) -> float:
         return self.compute_budget if self.compute_budget is not None else 0.8 * self.tick_period(dt)
 
-    def failure_schedule(self) -> list[tuple[float, str, int]]:
-        """Agent kills and restarts as (sim time, "kill" | "restart", robot), in time order."""
-        return sorted([(t, "kill", j) for j, t in self.kill] + [(t, "restart", j) for j, t in self.restart])
-
 
 @dataclass(frozen=True)
 class Recording:
@@ -107,170 +103,213 @@ class Scenario:
 
 
 def load(path=None, overrides: dict | None = None) -> Scenario:
-    """Read a TOML scenario (default: the paper's), apply overrides, validate."""
+    """Read a TOML scenario (default: the paper's), apply overrides, validate.
+
+    overrides: {dotted field: value}, e.g. {"swarm.particles": 30, "network.faults.drop": 0.1};
+    None values are ignored (a flag that was not given).
+    """
+    return from_dict(apply_overrides(read_tables(path), overrides or {}))
+
+
+def read_tables(path=None, _seen=()) -> dict:
+    """The raw tables of a scenario file (default: the paper's), its `base` merged in.
+
+    `base = "NAME"` (a file, or a name in scenarios/) starts from that scenario: the file's
+    own keys replace the base's, table by table, so a variant states only what differs.
+    """
     path = Path(path) if path else DEFAULT_SCENARIO
     if not path.exists() and (SCENARIO_DIR / f"{path}.toml").exists():
         path = SCENARIO_DIR / f"{path}.toml"  # a bare scenario name
     try:
         raw = tomllib.loads(path.read_text())
-    except FileNotFoundError:
+    except (FileNotFoundError, IsADirectoryError):
         raise ScenarioError("file", str(path), "an existing TOML file or a name in scenarios/") from None
     except tomllib.TOMLDecodeError as e:
         raise ScenarioError("file", str(path), f"valid TOML ({e})") from None
     raw.setdefault("name", path.stem)
-    return from_dict(apply_overrides(raw, overrides or {}))
+    base = raw.pop("base", None)
+    if base is None:
+        return raw
+    if not isinstance(base, str):
+        raise ScenarioError("base", base, "the name or file of the scenario this one starts from")
+    if path.resolve() in _seen:
+        raise ScenarioError("base", base, "a scenario that does not start from itself (a cycle)")
+    return _merged(read_tables(base if Path(base).exists() else SCENARIO_DIR / f"{base}.toml",
+                               _seen + (path.resolve(),)), raw)
 
 
-def apply_overrides(raw: dict, ov: dict) -> dict:
-    """Apply the common command-line knobs to the raw tables before validation."""
+def _merged(base: dict, over: dict) -> dict:
+    """base with over's keys replacing its own; tables merged key by key."""
+    out = dict(base)
+    for key, value in over.items():
+        out[key] = _merged(base[key], value) if isinstance(value, dict) and isinstance(base.get(key), dict) else value
+    return out
+
+
+def apply_overrides(raw: dict, overrides: dict) -> dict:
+    """A copy of the raw tables with each dotted field set (before validation, so a bad
+    value is reported under its field).
+
+    A new robot count drops the scenario's per-robot lists, which no longer fit: explicit
+    initial poses (the robots start on their slots), explicit offsets (the named pattern,
+    default polygon), explicit graph edges (a ring). A named pattern or graph kind drops
+    the explicit offsets or edges it replaces.
+    """
     raw = copy.deepcopy(raw)
-    for key, dotted in (("duration", "duration"), ("seed", "seed"), ("particles", "swarm.particles"),
-                        ("generations", "swarm.generations"), ("mode", "network.mode")):
-        if ov.get(key) is not None:
-            *tables, leaf = dotted.split(".")
-            t = raw
-            for name in tables:
-                t = t.setdefault(name, {})
-            t[leaf] = ov[key]
-    if ov.get("robots") is not None:
-        robots = raw.setdefault("robots", {})
-        robots["count"] = ov["robots"]
-        robots.pop("initial_poses", None)
-        robots.setdefault("initial", "slots")
-        form = raw.setdefault("formation", {})
-        if "offsets" in form:
-            form.pop("offsets")
-            form.setdefault("pattern", "polygon")
-            form.setdefault("spacing", 0.1)
-        graph = raw.setdefault("graph", {})
-        if graph.get("kind", "complete") == "explicit":
-            graph["kind"] = "ring"
-            graph.pop("edges", None)
-    if ov.get("formation") is not None:
-        form = raw.setdefault("formation", {})
-        form.pop("offsets", None)
-        form["pattern"] = ov["formation"]
-        form.setdefault("spacing", 0.1)
-    if ov.get("graph") is not None:
-        raw.setdefault("graph", {})["kind"] = ov["graph"]
-    for key in ("kill", "restart"):
-        if ov.get(key):
-            raw.setdefault("network", {})[key] = list(ov[key])
-    for key in ("speed", "compute_budget"):
-        if ov.get(key) is not None:
-            raw.setdefault("network", {})[key] = ov[key]
-    fault_flags = {k: ov.get(k) for k in FAULT_FLAGS}
-    if any(v is not None for v in fault_flags.values()):
-        raw = faults_mod.apply_fault_flags(raw, **fault_flags)
+    for dotted, value in overrides.items():
+        if value is None:
+            continue
+        *tables, leaf = dotted.split(".")
+        t = raw
+        for name in tables:
+            t = t.setdefault(name, {}) if isinstance(t, dict) else None
+        if not isinstance(t, dict):
+            continue  # a table that is not a table: validation reports it
+        t[leaf] = list(value) if isinstance(value, tuple) else value
+        if dotted == "robots.count":
+            if "initial_poses" in t or t.get("initial") == "poses":
+                t.pop("initial_poses", None)
+                t["initial"] = "slots"
+            _subtable(raw, "formation").pop("offsets", None)
+            graph = _subtable(raw, "graph")
+            if graph.get("kind") == "explicit":
+                graph["kind"] = "ring"
+                graph.pop("edges", None)
+        elif dotted == "formation.pattern":
+            t.pop("offsets", None)
+        elif dotted == "graph.kind" and value != "explicit":
+            t.pop("edges", None)
     return raw
 
 
-FAULT_FLAGS = ("delay_ms", "jitter_ms", "drop", "burst", "partitions", "jitter_distribution")
+def _subtable(raw: dict, name: str) -> dict:
+    t = raw.setdefault(name, {})
+    return t if isinstance(t, dict) else {}
 
 
 def from_dict(raw: dict) -> Scenario:
-    """Validate raw tables (as parsed from TOML) into a Scenario."""
+    """Validate raw tables (as parsed from TOML) into a Scenario; ScenarioError names a bad field."""
     top = Table(raw, "")
     name = top.string("name", "scenario")
     description = top.string("description", "")
     seed = top.number("seed", 0, lo=0, hi=2**63 - 1, integer=True)
     duration = top.number("duration", 60.0, lo=0.0, lo_open=True)
     dt = top.number("dt", 0.1, lo=0.0, lo_open=True)
-
     rt = top.table("robots")
     count = rt.number("count", 3, lo=1, hi=256, integer=True)
-
-    ft = top.table("formation")
-    if "offsets" in ft.raw:
-        offsets = ft.matrix("offsets", count, 2)
-        formation_name = "explicit"
-        if "pattern" in ft.raw:
-            raise ScenarioError("formation.pattern", ft.raw["pattern"], "either offsets or a pattern, not both")
-    else:
-        formation_name = ft.choice("pattern", "polygon", formation.PATTERNS)
-        spacing = ft.number("spacing", 0.1, lo=0.0, lo_open=True)
-        offsets = formation.pattern_offsets(formation_name, count, spacing)
-    ft.get("spacing", None)
-    ft.close()
-
+    offsets, formation_name = _formation(top.table("formation"), count)
     ref = _reference(top.table("reference"))
-
-    initial = rt.choice("initial", "poses" if "initial_poses" in rt.raw else "slots", ("poses", "slots"))
-    if initial == "poses":
-        poses = rt.matrix("initial_poses", count, 3)
-    else:
-        jitter = rt.number("initial_jitter", 0.0, lo=0.0)
-        start = ref.poses(0.0)
-        poses = np.column_stack([start[:2] + offsets, np.full(count, start[2])])
-        rng = np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(2**31,)))
-        poses[:, :2] += rng.uniform(-jitter, jitter, size=(count, 2))
-    rt.close()
-
-    gt = top.table("graph")
-    graph_name = gt.choice("kind", "complete", formation.GRAPHS + ("explicit",))
-    edges = None
-    if graph_name == "explicit":
-        edges = gt.get("edges", None)
-        if (not isinstance(edges, list) or not edges or not all(
-                isinstance(e, list) and len(e) == 2 and all(isinstance(i, int) and not isinstance(i, bool)
-                                                            and 0 <= i < count for i in e) for e in edges)):
-            raise ScenarioError("graph.edges", edges, f"a non-empty list of [i, j] pairs of robot indices 0..{count - 1}")
-    gt.close()
-    neighbours = formation.graph_neighbours(graph_name, count, edges)
-
-    mt = top.table("mpc")
-    mpc = Mpc(
-        horizon=mt.number("horizon", 10, lo=2, hi=200, integer=True),
-        prediction_dt=mt.number("prediction_dt", 0.1, lo=0.0, lo_open=True),
-        P=mt.vector("P", (0.1, 0.1, 0.1), 3, lo=0.0),
-        Q=mt.vector("Q", (0.1, 0.1, 0.1), 3, lo=0.0),
-        v_max=mt.number("v_max", 10.0, lo=0.0, lo_open=True),
-        omega_max=mt.number("omega_max", math.pi, lo=0.0, lo_open=True),
-    )
-    if mpc.prediction_dt * mpc.omega_max > math.pi:
-        raise ScenarioError("mpc.omega_max", mpc.omega_max,
-                            f"at most pi / prediction_dt = {math.pi / mpc.prediction_dt:g} "
-                            "(a heading change of more than half a turn per prediction step)")
-    mt.close()
-
-    st = top.table("swarm")
-    inertia = st.vector("inertia", (0.9, 0.4), 2, lo=0.0)
-    swarm = Swarm(
-        particles=st.number("particles", 100, lo=1, hi=100_000, integer=True),
-        generations=st.number("generations", 100, lo=1, hi=100_000, integer=True),
-        inertia_start=inertia[0], inertia_end=inertia[1],
-        c1=st.number("c1", 2.0, lo=0.0), c2=st.number("c2", 2.0, lo=0.0),
-        velocity_limit=st.number("velocity_limit", 0.2, lo=0.0, hi=1.0, lo_open=True),
-    )
-    st.close()
-
-    nt = top.table("network")
-    network = Network(
-        mode=nt.choice("mode", "sync", MODES),
-        exchange_timeout=nt.number("exchange_timeout", 0.5, lo=0.0, lo_open=True),
-        control_timeout=nt.number("control_timeout", 5.0, lo=0.0, lo_open=True),
-        faults=faults_mod.parse_faults(nt.get("faults", None), nt.get("links", None), count),
-        generation_time=nt.number("generation_time", 0.0005, lo=0.0, lo_open=True),
-        compute_budget=(nt.number("compute_budget", 0.0, lo=0.0, lo_open=True)
-                        if nt.raw.get("compute_budget") is not None else nt.get("compute_budget", None)),
-        speed=nt.number("speed", 1.0, lo=0.0, lo_open=True),
-        kill=_agent_events(nt, "kill", count, duration),
-        restart=_agent_events(nt, "restart", count, duration),
-    )
-    nt.close()
-
-    rec = top.table("recording")
-    recording = Recording(particles_every=rec.number("particles_every", 10, lo=0, integer=True),
-                          trail=rec.number("trail", 100, lo=0, integer=True))
-    rec.close()
+    poses = _initial_poses(rt, count, offsets, ref, seed)
+    neighbours, graph_name = _graph(top.table("graph"), count)
+    mpc = _mpc(top.table("mpc"))
+    swarm = _swarm(top.table("swarm"))
+    network = _network(top.table("network"), count)
+    recording = _recording(top.table("recording"))
     top.close()
-
     for arr in (poses, offsets):
         arr.setflags(write=False)
     return Scenario(name=name, seed=seed, duration=duration, dt=dt, initial_poses=poses,
                     offsets=offsets, neighbours=neighbours, reference=ref, mpc=mpc, swarm=swarm,
                     network=network, recording=recording, description=description, formation_name=formation_name,
                     graph_name=graph_name, source=raw)
+
+
+def _formation(t: Table, count: int) -> tuple[np.ndarray, str]:
+    if "offsets" in t.raw:
+        if "pattern" in t.raw:
+            raise ScenarioError("formation.pattern", t.raw["pattern"], "either offsets or a pattern, not both")
+        offsets, name = t.matrix("offsets", count, 2), "explicit"
+        t.get("spacing", None)
+    else:
+        name = t.choice("pattern", "polygon", formation.PATTERNS)
+        offsets = formation.pattern_offsets(name, count, t.number("spacing", 0.1, lo=0.0, lo_open=True))
+    t.close()
+    return offsets, name
+
+
+def _initial_poses(t: Table, count: int, offsets, ref: Reference, seed: int) -> np.ndarray:
+    initial = t.choice("initial", "poses" if "initial_poses" in t.raw else "slots", ("poses", "slots"))
+    if initial == "poses":
+        poses = t.matrix("initial_poses", count, 3)
+    else:
+        jitter = t.number("initial_jitter", 0.0, lo=0.0)
+        start = ref.poses(0.0)
+        poses = np.column_stack([start[:2] + offsets, np.full(count, start[2])])
+        rng = np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(2**31,)))
+        poses[:, :2] += rng.uniform(-jitter, jitter, size=(count, 2))
+    t.close()
+    return poses
+
+
+def _graph(t: Table, count: int):
+    kind = t.choice("kind", "complete", formation.GRAPHS + ("explicit",))
+    edges = None
+    if kind == "explicit":
+        edges = t.get("edges", None)
+        if (not isinstance(edges, list) or not edges or not all(
+                isinstance(e, list) and len(e) == 2 and all(isinstance(i, int) and not isinstance(i, bool)
+                                                            and 0 <= i < count for i in e) for e in edges)):
+            raise ScenarioError("graph.edges", edges, f"a non-empty list of [i, j] pairs of robot indices 0..{count - 1}")
+    t.close()
+    return formation.graph_neighbours(kind, count, edges), kind
+
+
+def _mpc(t: Table) -> Mpc:
+    d = Mpc()
+    mpc = Mpc(
+        horizon=t.number("horizon", d.horizon, lo=2, hi=200, integer=True),
+        prediction_dt=t.number("prediction_dt", d.prediction_dt, lo=0.0, lo_open=True),
+        P=t.vector("P", d.P, 3, lo=0.0),
+        Q=t.vector("Q", d.Q, 3, lo=0.0),
+        v_max=t.number("v_max", d.v_max, lo=0.0, lo_open=True),
+        omega_max=t.number("omega_max", d.omega_max, lo=0.0, lo_open=True),
+    )
+    if mpc.prediction_dt * mpc.omega_max > math.pi:
+        raise ScenarioError("mpc.omega_max", mpc.omega_max,
+                            f"at most pi / prediction_dt = {math.pi / mpc.prediction_dt:g} "
+                            "(a heading change of more than half a turn per prediction step)")
+    t.close()
+    return mpc
+
+
+def _swarm(t: Table) -> Swarm:
+    d = Swarm()
+    inertia = t.vector("inertia", (d.inertia_start, d.inertia_end), 2, lo=0.0)
+    swarm = Swarm(
+        particles=t.number("particles", d.particles, lo=1, hi=100_000, integer=True),
+        generations=t.number("generations", d.generations, lo=1, hi=100_000, integer=True),
+        inertia_start=inertia[0], inertia_end=inertia[1],
+        c1=t.number("c1", d.c1, lo=0.0), c2=t.number("c2", d.c2, lo=0.0),
+        velocity_limit=t.number("velocity_limit", d.velocity_limit, lo=0.0, hi=1.0, lo_open=True),
+    )
+    t.close()
+    return swarm
+
+
+def _network(t: Table, count: int) -> Network:
+    d = Network()
+    budget = t.get("compute_budget", d.compute_budget)
+    network = Network(
+        mode=t.choice("mode", d.mode, MODES),
+        exchange_timeout=t.number("exchange_timeout", d.exchange_timeout, lo=0.0, lo_open=True),
+        control_timeout=t.number("control_timeout", d.control_timeout, lo=0.0, lo_open=True),
+        faults=faults_mod.parse_faults(t.get("faults", None), t.get("links", None), count),
+        generation_time=t.number("generation_time", d.generation_time, lo=0.0, lo_open=True),
+        compute_budget=None if budget is None else t.number("compute_budget", budget, lo=0.0, lo_open=True),
+        speed=t.number("speed", d.speed, lo=0.0, lo_open=True),
+        kill=_agent_events(t, "kill", count),
+        restart=_agent_events(t, "restart", count),
+    )
+    t.close()
+    return network
+
+
+def _recording(t: Table) -> Recording:
+    d = Recording()
+    recording = Recording(particles_every=t.number("particles_every", d.particles_every, lo=0, integer=True),
+                          trail=t.number("trail", d.trail, lo=0, integer=True))
+    t.close()
+    return recording
 
 
 def parse_agent_event(text, count: int, field_name: str) -> tuple[int, float]:
@@ -288,7 +327,7 @@ def parse_agent_event(text, count: int, field_name: str) -> tuple[int, float]:
     return robot, t
 
 
-def _agent_events(t: Table, key: str, count: int, duration: float):
+def _agent_events(t: Table, key: str, count: int):
     items = t.get(key, [])
     if not isinstance(items, list):
         raise ScenarioError(t.name(key), items, "a list of 'ROBOT@T' strings")

@@ -8,12 +8,13 @@ a particle that the link's fault model dropped counts as already timed out.
 
 from __future__ import annotations
 
+import math
 import time
 
-from agents.agent import Agent
-from broker_free_sim.exchange import Inbox
+from agents.agent import Agent, run_steps
+from broker_free_sim.exchange import Inbox, telemetry
 from broker_free_sim.faults import link_model
-from broker_free_sim.wire import Best, State
+from broker_free_sim.messages import Best, State
 from runtime.node import Node
 
 
@@ -26,7 +27,7 @@ class AgentProcess:
         self.mode = sc.network.mode
         self.timeout = sc.network.exchange_timeout
         self.budget = sc.network.budget(sc.dt)
-        self.tick_deadline = float("inf")  # realtime: the end of this tick's compute budget
+        self.tick_deadline = math.inf  # realtime: the end of this tick's compute budget
         self.state: State | None = None
         self.wait_s = 0.0
         self.rejected_before = 0
@@ -34,79 +35,60 @@ class AgentProcess:
     def handle(self, key: str, msg) -> None:
         if isinstance(msg, Best):
             self.inbox.offer(msg, time.monotonic(), msg.tick * self.node.scenario.dt)
-        elif isinstance(msg, State) and msg.robot == self.robot:
-            if self.state is None or msg.tick > self.state.tick:
-                self.state = msg
+        elif isinstance(msg, State) and (self.state is None or msg.tick > self.state.tick):
+            self.state = msg
 
-    def wait_until(self, done, deadline: float) -> None:
-        """Take inbound messages, releasing delayed ones when due, until done() or the deadline."""
-        while True:
-            now = time.monotonic()
-            due = self.inbox.release(now)
-            if done() or now >= deadline:
-                return
-            self.node.pump(self.handle, (deadline if due is None else min(deadline, due)) - now)
+    def live(self, i: int) -> bool:
+        return str(i) in self.node.alive
 
-    def exchange(self, best: Best):
-        """Publish this generation's best; return the neighbours' bests of the same generation."""
-        self.node.publish(f"best/{self.robot}", best)
-        if best.final:
-            return None
-        stamp = (best.tick, best.generation)
+    def wait(self, done) -> None:
+        """Take messages until done() or this generation's deadline; the time counts as waiting."""
         t0 = time.monotonic()
-        if self.mode != "async":  # sync, and realtime within the tick's budget
-            alive = self.node.alive
-            self.wait_until(lambda: not self.inbox.waiting_for(stamp, lambda i: str(i) in alive),
-                            min(t0 + self.timeout, self.tick_deadline))
-        else:  # async: never wait, take whatever has arrived
-            while not self.node.bus.inbound.empty():
-                self.node.pump(self.handle, 0)
-            self.inbox.release(time.monotonic())
+        self.node.pump_until(self.handle, done, min(t0 + self.timeout, self.tick_deadline), self.inbox.release)
         self.wait_s += time.monotonic() - t0
-        return self.inbox.take(stamp)
+
+    def exchange(self, bests: dict) -> dict:
+        """Publish this generation's best; return the neighbours' bests of the same generation."""
+        best = bests[self.robot]
+        self.node.publish(best)
+        if best.final:
+            return {self.robot: None}
+        stamp = (best.tick, best.generation)
+        if self.mode != "async":  # sync, and realtime within the tick's budget
+            self.wait(lambda: not self.inbox.waiting_for(stamp, self.live))
+        else:  # async: never wait, take whatever has arrived
+            self.node.drain(self.handle)
+            self.inbox.release(time.monotonic())
+        return {self.robot: self.inbox.take(stamp)}
 
     def await_finals(self, tick: int) -> None:
         """Let the neighbours' final bests of the tick come in before reporting it, so that
         every message is counted in the telemetry of its own tick (as in-process). They
         were sent with the neighbours' controls: a round trip at most, bounded anyway."""
-        if self.mode == "async":
-            return
-        t0 = time.monotonic()
-        alive = self.node.alive
-        self.wait_until(lambda: not self.inbox.finals_pending(tick, lambda i: str(i) in alive),
-                        min(t0 + self.timeout, self.tick_deadline))
-        self.wait_s += time.monotonic() - t0
+        if self.mode != "async":
+            self.wait(lambda: not self.inbox.finals_pending(tick, self.live))
 
     def next_state(self, after_tick: int) -> State | None:
         """Wait for the state of a tick after `after_tick`; None once the plant is gone."""
-        while self.state is None or self.state.tick <= after_tick:
-            if "plant" not in self.node.alive:
-                return None
-            self.node.pump(self.handle, 0.2)
-        return self.state
+        def ready():
+            return (self.state is not None and self.state.tick > after_tick) or "plant" not in self.node.alive
+        self.node.pump_until(self.handle, ready)
+        s = self.state
+        return s if s is not None and s.tick > after_tick else None
 
     def run(self) -> None:
-        node, j, tick = self.node, self.robot, -1
+        node, tick = self.node, -1
         while (state := self.next_state(tick)) is not None:
             tick, self.wait_s = state.tick, 0.0
             stop = None
             if self.mode == "realtime":  # anytime CPSO: stop the generations when the budget is spent
                 self.tick_deadline = time.monotonic() + self.budget
                 stop = lambda: time.monotonic() >= self.tick_deadline  # noqa: E731
-            step = self.agent.control_step(tick, state.pose, stop)
-            best = next(step)
-            while True:
-                received = self.exchange(best)
-                try:
-                    best = step.send(received)
-                except StopIteration as done:
-                    control = done.value
-                    break
-            node.publish(f"control/{j}", control)
+            control = run_steps({self.robot: self.agent.control_step(tick, state.pose, stop)}, self.exchange)
+            node.publish(control[self.robot])
             self.await_finals(tick)
-            rejected = node.rejects.count - self.rejected_before
-            self.rejected_before = node.rejects.count
-            node.publish(f"telemetry/{j}", self.agent.telemetry(tick, self.wait_s, self.inbox, rejected))
+            rejected, self.rejected_before = node.rejects.count - self.rejected_before, node.rejects.count
+            node.publish(telemetry(self.agent.report(tick), self.inbox, self.wait_s, rejected))
 
 
 def run_agent(scenario, robot: int, run_id: str, listen, connect, ready_timeout: float) -> int:

@@ -8,24 +8,21 @@ Fast and deterministic: the reference the distributed runtime is compared agains
 
 from __future__ import annotations
 
-import dataclasses
 import time
 from pathlib import Path
 
-import numpy as np
-
-from agents.agent import Agent
+from agents.agent import Agent, run_steps
 from broker_free_sim.bus import LocalBus
-from broker_free_sim.exchange import Inbox
-from broker_free_sim.faults import lag_generations, link_model
+from broker_free_sim.exchange import Inbox, telemetry
+from broker_free_sim.faults import FailureSchedule, lag_generations, link_model
 from broker_free_sim.plant import Plant
-from broker_free_sim.runlog import (Progress, RunLog, TelemetryLog, agent_event, summary, summary_table,
-                                    write_outputs)
+from broker_free_sim.runlog import RunLog, TelemetryLog, summary, write_outputs
 from broker_free_sim.scenario import Scenario
+from runtime.cli import Progress, summary_table
 
 
 class InProcessRun:
-    def __init__(self, scenario: Scenario, bus: LocalBus | None = None):
+    def __init__(self, scenario: Scenario, bus: LocalBus | None = None, stream_to: Path | None = None):
         net = scenario.network
         if net.mode == "realtime":
             raise ValueError("realtime mode runs on the wall clock: use the distributed runtime")
@@ -33,9 +30,9 @@ class InProcessRun:
         self.bus = bus or LocalBus()
         self.plant = Plant(scenario)
         self.agents = [Agent(scenario, j) for j in range(scenario.robots)]
-        self.log = RunLog(scenario)
+        self.log = RunLog(scenario, stream_to)
         self.step_times: list[float] = []
-        self.sync = scenario.network.mode == "sync"
+        self.sync = net.mode == "sync"
         self.clock = 0  # generations run so far: the in-process unit of time
         self.inbox = [Inbox(j, a.neighbours, link_model(net.faults, scenario.seed),
                             lambda d: lag_generations(d, net.generation_time)) for j, a in enumerate(self.agents)]
@@ -49,69 +46,66 @@ class InProcessRun:
         self.telemetry = TelemetryLog()
         self.bus.subscribe("telemetry/*", self.telemetry.add)
         self.active = [True] * scenario.robots
-        self.agent_events: list[dict] = []
-        self.schedule = net.failure_schedule()
+        self.failures = FailureSchedule(net)
 
     def _offer_to(self, inbox: Inbox):
         return lambda msg: inbox.offer(msg, self.clock, self.plant.t)
 
-    def run_schedule(self) -> None:
-        """Agent failures due by now: a killed agent stops taking part, a restarted one
-        comes back as a fresh agent (cold swarm, sequence numbers from the start)."""
-        while self.schedule and self.schedule[0][0] <= self.plant.t + 1e-9:
-            _, what, j = self.schedule.pop(0)
-            if what == "kill" and self.active[j]:
-                self.active[j] = False
-            elif what == "restart" and not self.active[j]:
-                self.active[j], self.agents[j] = True, Agent(self.scenario, j)
-            else:
-                continue
-            self.agent_events.append(agent_event(j, "killed" if what == "kill" else "restarted",
-                                                 self.plant.tick, self.plant.t))
+    def fail(self, what: str, j: int) -> bool:
+        """A killed agent stops taking part; a restarted one comes back as a fresh agent
+        (cold swarm, sequence numbers from the start). Whether anything changed."""
+        if what == "kill" and self.active[j]:
+            self.active[j] = False
+            return True
+        if what == "restart" and not self.active[j]:
+            self.active[j], self.agents[j] = True, Agent(self.scenario, j)
+            return True
+        return False
 
-    def tick(self) -> None:
-        """One control step of every robot, then one plant step."""
+    def exchange(self, bests: dict) -> dict:
+        """One round: publish every best, then give each agent what its inbox holds for it."""
+        for best in bests.values():
+            self.bus.publish(best)
+        self.clock += 1
+        received = {}
+        for j, best in bests.items():
+            inbox = self.inbox[j]
+            # sync: the receiver would wait for every held (delayed) particle of this generation
+            inbox.release(float("inf") if self.sync else self.clock)
+            received[j] = None if best.final else inbox.take((best.tick, best.generation))
+        return received
+
+    def tick(self):
+        """One control step of every robot, then one plant step; the tick's record."""
         t0 = time.perf_counter()
         bus, plant, k = self.bus, self.plant, self.plant.tick
-        self.run_schedule()
+        self.failures.run(k, plant.t, self.fail)
         for s in plant.states():
-            bus.publish(f"state/{s.robot}", s)
+            bus.publish(s)
         steps = {j: a.control_step(k, self.states[j].pose) for j, a in enumerate(self.agents) if self.active[j]}
-        pending = {j: next(step) for j, step in steps.items()}
-        while pending:
-            for j, best in pending.items():
-                bus.publish(f"best/{j}", best)
-            self.clock += 1
-            following = {}
-            for j, best in pending.items():
-                inbox = self.inbox[j]
-                # sync: the receiver would wait for every held (delayed) particle of this generation
-                inbox.release(float("inf") if self.sync else self.clock)
-                try:
-                    following[j] = steps[j].send(None if best.final else inbox.take((k, best.generation)))
-                except StopIteration as done:
-                    bus.publish(f"control/{j}", done.value)
-                    bus.publish(f"telemetry/{j}", self.agents[j].telemetry(k, 0.0, inbox))
-            pending = following
-        metrics = plant.metrics()
-        poses = plant.poses.copy()
-        fell_back = plant.step(self.controls)
-        metrics = dataclasses.replace(metrics, fallback=fell_back.astype(np.int64))
-        bus.publish("metrics", metrics)
-        self.log.add(metrics, poses, plant.applied)
+        for j, control in run_steps(steps, self.exchange).items():
+            bus.publish(control)
+            bus.publish(telemetry(self.agents[j].report(k), self.inbox[j], wait_s=0.0))
+        record = plant.advance(self.controls)
+        bus.publish(record)
+        self.log.add(record)
         self.step_times.append(time.perf_counter() - t0)
+        return record
 
     def run(self, progress: Progress | None = None) -> None:
         while not self.plant.done:
-            self.tick()
+            record = self.tick()
             if progress:
-                progress.update(self.plant.tick, f"e_T {self.log.rows[-1][2]:.4f} e_F {self.log.rows[-1][3]:.4f}")
+                progress.tick(record)
 
 
 def run_inprocess(scenario: Scenario, out_dir: Path, quiet: bool = False, record: Path | None = None,
                   plots: bool = True) -> dict:
-    """Run to the end (or to Ctrl-C); write metrics.csv, summary.json, the recording and plots."""
-    run = InProcessRun(scenario)
+    """Run to the end (or to an interruption, which propagates after the outputs of the
+    completed ticks are written); write metrics.csv (streamed), summary.json, the
+    recording and plots."""
+    out_dir.mkdir(parents=True, exist_ok=True)
+    run = InProcessRun(scenario, stream_to=out_dir / "metrics.csv")
     recorder = None
     if record is not None:
         from viz.recording import Recorder
@@ -124,12 +118,12 @@ def run_inprocess(scenario: Scenario, out_dir: Path, quiet: bool = False, record
         run.run(progress)
     finally:
         progress.close()
-        wall = time.perf_counter() - t0
-        result = summary(run.log, "inprocess", wall, run.step_times, messages=run.telemetry.messages(),
-                         fallback_ticks=int(run.plant.fallback_ticks.sum()), agent_events=run.agent_events)
+        result = summary(run.log, "inprocess", time.perf_counter() - t0, run.step_times,
+                         messages=run.telemetry.messages(), fallback_ticks=int(run.plant.fallback_ticks.sum()),
+                         agent_events=run.failures.events)
         write_outputs(out_dir, run.log, result)
         if recorder is not None:
-            for e in run.agent_events:
+            for e in run.failures.events:
                 recorder.warn(f"robot {e['robot']} {e['event']} at t = {e['t']:g} s", e["tick"])
             recorder.close(result)
     if plots:
@@ -139,4 +133,3 @@ def run_inprocess(scenario: Scenario, out_dir: Path, quiet: bool = False, record
         print(summary_table(result))
         print(f"  outputs in {out_dir}")
     return result
-

@@ -18,9 +18,10 @@ import time
 from multiprocessing.connection import wait
 from pathlib import Path
 
-from broker_free_sim.runlog import summary_table
-from runtime.node import Shutdown, configure_zenoh_runtime, install_signal_handlers
+from runtime.cli import summary_table
 from runtime.roles import role_options, run_role, warm_up
+from runtime.signals import Shutdown, install_signal_handlers
+from runtime.transport import configure_zenoh_runtime
 
 
 def free_ports(n: int) -> list[int]:
@@ -53,7 +54,7 @@ class Launch:
         self.procs: dict[str, mp.Process] = {}
         self.retired: list[mp.Process] = []  # killed on schedule: to reap, not failures
         self.endpoints: dict[str, str] = {}
-        self.ctx = mp.get_context("spawn")  # never fork after Zenoh was loaded (FIELD_NOTES)
+        self.ctx = mp.get_context("spawn")  # a child forked after Zenoh was loaded hangs
         self.plant_conn, self._plant_end = self.ctx.Pipe()
 
     def roles(self) -> list[str]:
@@ -144,6 +145,7 @@ class Launch:
 
 def run_distributed(scenario, out_dir: Path, quiet: bool = False, record: Path | None = None,
                     ready_timeout: float = 30.0) -> int:
+    """Spawn, supervise and stop a run; its exit status. Ctrl-C and SIGTERM stop every child."""
     install_signal_handlers()
     configure_zenoh_runtime()
     warm_up(scenario)  # compile the kernels once here; the children load them from the cache

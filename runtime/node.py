@@ -1,90 +1,43 @@
-"""What every distributed process shares: its Zenoh session, signals, peer tracking, and
-decoding of untrusted messages.
+"""What every distributed process shares: its Zenoh session, the wait for messages and
+peers, and decoding of untrusted messages.
 
 A process opens its session with `with Node(...) as node:` so the session is closed on
-every path (FIELD_NOTES: a subscriber still declared at exit hangs the interpreter).
-SIGTERM and SIGINT raise `Shutdown` on the main thread; a child started by the launcher
-also gets SIGTERM when its parent dies (Linux parent-death signal), so none is orphaned.
+every path: a subscriber still declared at interpreter exit hangs the process forever.
 """
 
 from __future__ import annotations
 
-import ctypes
 import logging
-import os
-import signal
+import math
 import time
+from typing import Callable
 
 import zenoh
 
-from broker_free_sim import wire
-from broker_free_sim.bus import ALIVE, ZenohBus, zenoh_config
+from broker_free_sim import codec
+from runtime.transport import ALIVE, ZenohBus, zenoh_config
 
 log = logging.getLogger("formation-mpc")
-
-
-# Zenoh's async pools with one worker each (unless the user set ZENOH_RUNTIME): a run puts
-# 4-25 peers on a 2-core machine, and their default thread pools only fight over the cores.
-# Measured on the paper scenario: 56-63 ms per control step against 61-63 ms by default.
-ZENOH_RUNTIME = ("(rx: (handover: app), net: (handover: app), acc: (handover: app), "
-                 "app: (worker_threads: 1), tx: (worker_threads: 1))")
-
-
-def configure_zenoh_runtime() -> None:
-    """Call before the first session opens (and before spawning peers, which inherit it)."""
-    os.environ.setdefault("ZENOH_RUNTIME", ZENOH_RUNTIME)
-
-
-class Shutdown(BaseException):
-    """SIGTERM or SIGINT: stop, clean up, write what was done."""
-
-    def __init__(self, signum: int):
-        super().__init__(signal.Signals(signum).name)
-        self.signum = signum
+MAX_WAIT_S = 1.0  # the longest single wait for an event: a stop is always noticed within it
 
 
 class PeersMissing(RuntimeError):
     """The peers a process needs did not show up in time."""
 
 
-def install_signal_handlers() -> None:
-    """The first SIGTERM/SIGINT raises Shutdown; later ones are ignored, so that the
-    clean-up they started (writing the outputs, closing the session) is not cut short.
-    A process stuck in its clean-up still ends: its parent follows up with SIGKILL."""
-    state = {"stopping": False}
-
-    def handler(signum, frame):
-        if not state["stopping"]:
-            state["stopping"] = True
-            raise Shutdown(signum)
-    signal.signal(signal.SIGTERM, handler)
-    signal.signal(signal.SIGINT, handler)
-
-
-def die_with_parent(parent_pid: int | None) -> None:
-    """Ask the kernel for SIGTERM when the launcher dies (no orphans, even after SIGKILL)."""
-    if parent_pid is None:
-        return
-    try:
-        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
-    except OSError:
-        pass
-    if os.getppid() != parent_pid:  # the parent died before prctl took effect
-        raise Shutdown(signal.SIGTERM)
-
-
 class Node:
-    """A Zenoh peer in run `run_id`: decodes inbound messages and tracks who is alive."""
+    """A Zenoh peer in run `run_id`: decodes inbound messages and tracks who is alive.
 
-    def __init__(self, scenario, run_id: str, listen: str | None, connect, lease_ms: int = 1000,
-                 report_changes: bool = False):
-        """report_changes: keep liveliness changes in `changes` for the caller to drain."""
+    `on_alive(name, alive)`, when set, is called as liveliness tokens come and go.
+    """
+
+    def __init__(self, scenario, run_id: str, listen: str | None, connect, lease_ms: int = 1000):
         self.scenario, self.run_id = scenario, run_id
         self.config = zenoh_config(listen, connect, lease_ms)
-        self.decoder = wire.Decoder.for_scenario(scenario, run_id)
-        self.rejects = wire.RejectLog()
+        self.decoder = codec.Decoder.for_scenario(scenario, run_id)
+        self.rejects = codec.RejectLog()
         self.alive: set[str] = set()
-        self.changes: list[tuple[str, bool]] | None = [] if report_changes else None
+        self.on_alive: Callable[[str, bool], None] | None = None
         self.session = None
         self.bus: ZenohBus | None = None
 
@@ -98,40 +51,52 @@ class Node:
         if self.session is not None:
             self.session.close()
 
-    def publish(self, key: str, msg, seq: int = 0) -> None:
-        self.bus.publish(key, wire.encode(msg, self.run_id, seq))
+    def publish(self, msg) -> None:
+        self.bus.publish(msg.key(), codec.encode(msg, self.run_id))
 
-    def next_message(self, timeout: float | None):
-        """The next decoded message (key, msg), or None on timeout or a liveliness change.
-
-        Liveliness changes update `alive`; a malformed message is counted, logged
-        (rate-limited) and skipped.
-        """
+    def pump(self, handle, timeout: float | None) -> None:
+        """Wait up to `timeout` s (0: no wait) for the next event: hand a valid message to
+        handle(key, msg), note a liveliness change; a malformed message is counted, logged
+        (rate-limited) and dropped."""
         ev = self.bus.get(timeout)
         if ev is None:
-            return None
+            return
         kind, key, payload = ev
         if kind == ALIVE:
             (self.alive.add if payload else self.alive.discard)(key)
-            if self.changes is not None:
-                self.changes.append((key, payload))
-            return None
+            if self.on_alive is not None:
+                self.on_alive(key, payload)
+            return
         msg = self.decoder.try_decode(payload, self.rejects, key)
-        return None if msg is None else (key, msg)
+        if msg is not None:
+            handle(key, msg)
 
-    def pump(self, handle, timeout: float | None) -> None:
-        """Wait up to `timeout` for the next event; hand a message to handle(key, msg)."""
-        got = self.next_message(timeout)
-        if got is not None:
-            handle(*got)
+    def pump_until(self, handle, done: Callable[[], bool] | None = None, deadline: float = math.inf,
+                   wake: Callable[[float], float | None] | None = None) -> bool:
+        """Take events (see `pump`) until done() or the deadline (time.monotonic() s); whether done.
 
-    def wait_for_peers(self, names, timeout: float, on_message=None) -> None:
+        wake(now), if given, runs before every check and returns the next time it must run
+        again (the release of a delayed message), or None.
+        """
+        while True:
+            now = time.monotonic()
+            due = wake(now) if wake is not None else None
+            if done is not None and done():
+                return True
+            if now >= deadline:
+                return False
+            until = deadline if due is None else min(deadline, due)
+            self.pump(handle, min(until - now, MAX_WAIT_S))
+
+    def drain(self, handle) -> None:
+        """Take every event already queued, without waiting."""
+        while not self.bus.inbound.empty():
+            self.pump(handle, 0)
+
+    def wait_for_peers(self, names, timeout: float, handle=None) -> None:
         """Block until every name in `names` has a liveliness token, or raise PeersMissing."""
         names = set(names)
-        deadline = time.monotonic() + timeout
-        while not names <= self.alive:
-            left = deadline - time.monotonic()
-            if left <= 0:
-                missing = ", ".join(sorted(names - self.alive))
-                raise PeersMissing(f"peers not seen within {timeout:g} s: {missing}")
-            self.pump(on_message or (lambda key, msg: None), min(left, 0.2))
+        if not self.pump_until(handle or (lambda key, msg: None), lambda: names <= self.alive,
+                               time.monotonic() + timeout):
+            missing = ", ".join(sorted(names - self.alive))
+            raise PeersMissing(f"peers not seen within {timeout:g} s: {missing}")

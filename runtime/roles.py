@@ -12,7 +12,9 @@ import traceback
 from pathlib import Path
 
 from broker_free_sim import scenario as scenario_mod
-from runtime.node import PeersMissing, Shutdown, configure_zenoh_runtime, die_with_parent, install_signal_handlers
+from runtime.node import PeersMissing
+from runtime.signals import Shutdown, die_with_parent, install_signal_handlers
+from runtime.transport import configure_zenoh_runtime
 
 
 def parse_role(role: str, robots: int) -> tuple[str, int | None]:
@@ -36,14 +38,14 @@ def warm_up(sc) -> None:
     """Load (or compile) the numba kernels before joining the run: a first control step
     that compiles for seconds would blow every exchange timeout."""
     from runtime.inprocess import InProcessRun
-    raw = scenario_mod.apply_overrides(sc.source, {"particles": 4, "generations": 2, "duration": sc.dt})
+    raw = scenario_mod.apply_overrides(sc.source, {"swarm.particles": 4, "swarm.generations": 2, "duration": sc.dt})
     raw["network"] = {"mode": "sync"}  # same kernels and types; no faults, no schedule
     InProcessRun(scenario_mod.from_dict(raw)).tick()
 
 
 def role_main(role: str, opts: dict) -> int:
     logging.basicConfig(level=logging.INFO, format=f"{role}: %(levelname)s %(message)s")
-    configure_zenoh_runtime()
+    configure_zenoh_runtime()  # before the first session opens
     install_signal_handlers()
     try:
         die_with_parent(opts.get("parent_pid"))
@@ -64,7 +66,7 @@ def role_main(role: str, opts: dict) -> int:
             if opts.get("parent_pid") is None:  # started by hand: no launcher to draw the figures
                 make_plots_or_warn(Path(opts["out"]))
             return status
-        from viz.logger import run_logger
+        from runtime.logger_process import run_logger
         return run_logger(sc, record=Path(opts["record"]), out_dir=Path(opts["out"]), **common)
     except PeersMissing as e:
         print(f"{role}: error: {e}", file=sys.stderr)
@@ -79,3 +81,4 @@ def role_main(role: str, opts: dict) -> int:
 def run_role(role: str, opts: dict) -> None:
     """multiprocessing target: run the role and exit with its status."""
     sys.exit(role_main(role, opts))
+

@@ -15,4 +15,4 @@ def paper():
 @pytest.fixture
 def small_paper():
     """The paper scenario, 2 s with a reduced swarm: quick closed-loop runs."""
-    return scenario.load(None, {"duration": 2.0, "particles": 30, "generations": 20})
+    return scenario.load(None, {"duration": 2.0, "swarm.particles": 30, "swarm.generations": 20})

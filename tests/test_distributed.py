@@ -15,6 +15,7 @@ import pytest
 from tests.proc_util import ROOT, kill_all, launch, pid_alive, read_pids, wait_for
 
 SMALL = ["--particles", "30", "--generations", "20"]
+EXACT = ["--exchange-timeout", "30"]  # bit-for-bit runs: a stall on a loaded machine must not become a miss
 
 
 def run_to_end(*args, timeout=120):
@@ -35,8 +36,8 @@ def inprocess(tmp_path, name, *args):
 
 
 @pytest.mark.parametrize("args", [
-    ["--duration", "3", *SMALL],                                      # the paper scenario
-    ["scenarios/ring5.toml", "--duration", "2", *SMALL],              # 5 robots on a ring
+    ["--duration", "3", *SMALL, *EXACT],                              # the paper scenario
+    ["scenarios/ring5.toml", "--duration", "2", *SMALL, *EXACT],      # 5 robots on a ring
 ], ids=["paper", "ring5"])
 def test_sync_run_matches_inprocess(tmp_path, args):
     code, _, err = run_to_end(*args, "--quiet", "--no-record", "--out", tmp_path / "d")
@@ -125,7 +126,7 @@ def test_killing_the_launcher_takes_its_children_down(tmp_path):
 
 def test_roles_started_by_hand_give_the_launchers_result(tmp_path):
     from runtime.launcher import free_ports
-    args = ["--duration", "2", *SMALL]
+    args = ["--duration", "2", *SMALL, *EXACT]
     ports = free_ports(4)
     eps = [f"tcp/127.0.0.1:{port}" for port in ports]
     roles = ["plant", "agent:0", "agent:1", "agent:2"]
@@ -159,10 +160,9 @@ def test_bad_role_exits_2(tmp_path):
 
 
 def test_distributed_run_leaves_recording_and_figures(tmp_path):
-    from matplotlib import image as mpimg
     from rerun.chunk import RrdReader
 
-    from tests.test_viz import index_values, temporal
+    from tests.test_viz import index_values, png_size, temporal
     out = tmp_path / "rec"
     code, _, err = run_to_end("--duration", "2", *SMALL, "--quiet", "--out", out)
     assert code == 0, err
@@ -172,41 +172,101 @@ def test_distributed_run_leaves_recording_and_figures(tmp_path):
     assert index_values(series["/metrics/e_F"], "tick") == list(range(20))
     assert index_values(series["/world/plans/2"], "tick") == list(range(20))
     assert RrdReader(out / "run.rrd").blueprints()
-    for name in ("trajectories.png", "errors.png"):
-        img = mpimg.imread(out / name)
-        assert img.shape[:2] == (800, 1200) and img.std() > 0
+    for name in ("trajectories.png", "errors.png"):  # their content: test_viz
+        assert png_size(out / name) == (1200, 800)
 
 
-def test_interrupted_distributed_recording_is_readable(tmp_path):
+def test_ctrl_c_on_a_recorded_run_leaves_a_valid_recording_and_no_process(tmp_path):
+    import subprocess
+
     from tests.test_viz import index_values, temporal
     out = tmp_path / "rec"
-    with running(out, "--duration", "60", min_ticks=25) as (p, pids):
-        p.send_signal(signal.SIGTERM)
+    with running(out, "--duration", "60", min_ticks=25, start_new_session=True) as (p, pids):
+        os.killpg(p.pid, signal.SIGINT)  # what a terminal's Ctrl-C does
         p.communicate(timeout=20)
+        assert p.returncode == 128 + signal.SIGINT
         assert all_gone(pids)
+        verify = subprocess.run(["rerun", "rrd", "verify", str(out / "run.rrd")], capture_output=True, text=True,
+                                timeout=60)
+        assert verify.returncode == 0, verify.stderr
+        ticks = json.loads((out / "summary.json").read_text())["ticks"]
         logged = index_values(temporal(out / "run.rrd")["/metrics/e_F"], "tick")
-        assert logged[:10] == list(range(10))  # at least the first flushed block of ticks
+        assert logged == list(range(len(logged))) and 25 <= len(logged) <= ticks  # every tick up to the stop
+
+
+def matched(publisher, timeout=30.0) -> bool:
+    """Wait until the run's subscribers have reached this publisher (bounded)."""
+    return wait_for(lambda: publisher.matching_status, timeout, step=0.02)
 
 
 def test_malformed_messages_are_rejected_counted_and_change_nothing(tmp_path):
+    import numpy as np
     import zenoh
 
-    from broker_free_sim.bus import zenoh_config
-    args = ["--duration", "30", *SMALL]
+    from broker_free_sim import codec
+    from broker_free_sim.messages import Best
+    from runtime.transport import zenoh_config
+    args = ["--duration", "30", *SMALL, *EXACT]
     out = tmp_path / "d"
+    garbage = [b"", b"\x00\xff" * 40, b"\x93\x01\x02", b"\x81\xa1v\xcb" + b"\x7f" * 8, b"not msgpack at all"]
     with running(out, *args, "--no-record", min_ticks=3) as (p, pids):
         info = json.loads((out / "processes.json").read_text())
         prefix = f"cpso/{info['run_id']}/"
-        garbage = [b"", b"\x00\xff" * 40, b"\x93\x01\x02", b"\x81\xa1v\xcb" + b"\x7f" * 8, b"not msgpack at all"]
+        # a well-formed best of robot 0, on robot 2's key: a robot speaking for another
+        impostor = codec.encode(Best(0, 10**6, 1, np.zeros(3), np.zeros(18), 0.0, False, 10**9), info["run_id"])
         with zenoh.open(zenoh_config(None, [info["endpoints"]["plant"]])) as s:  # loopback only
-            time.sleep(1.0)  # until the run's subscriptions have reached this session
+            pubs = {key: s.declare_publisher(prefix + key) for key in ("best/0", "best/2", "state/1", "control/2")}
+            assert wait_for(lambda: len(list(s.info.peers_zid())) >= 4, 30), "this peer never met the run's peers"
+            assert all(matched(pub) for pub in pubs.values()), "the run's subscribers never reached this peer"
             for i in range(60):  # bounded: 60 puts on each key
-                for key in ("best/0", "best/2", "state/1", "control/2"):
-                    s.put(prefix + key, garbage[i % len(garbage)])
+                for key, pub in pubs.items():
+                    pub.put(impostor if key == "best/2" and i % 2 else garbage[i % len(garbage)])
             assert p.poll() is None, "the run ended before the garbage was sent"
-            time.sleep(0.5)  # let it arrive before this session goes
         p.communicate(timeout=90)
         assert p.returncode == 0
     summary = json.loads((out / "summary.json").read_text())
-    assert summary["messages"]["rejected"] > 0 and summary["ticks"] == 300
+    # best/0 and best/2 reach two agents each, state/1 one agent, control/2 the plant: 6 x 60
+    assert summary["messages"]["rejected"] == 6 * 60 and summary["ticks"] == 300
     assert (out / "metrics.csv").read_text() == inprocess(tmp_path, "i", *args)
+
+
+def test_an_alive_but_silent_agent_gets_the_fallback_and_its_particles_are_missed(tmp_path):
+    """Robot 1's agent holds its liveliness tokens and never speaks: the plant waits out
+    control_timeout every tick and applies the fallback (standstill: it never had a plan);
+    its neighbours miss its particle every generation but go on."""
+    import numpy as np
+    import zenoh
+
+    from runtime.launcher import free_ports
+    from runtime.transport import zenoh_config
+    ticks, gens, control_timeout = 5, 5, 1.0
+    args = ["--duration", str(ticks * 0.1), "--particles", "10", "--generations", str(gens),
+            "--exchange-timeout", "0.02", "--control-timeout", str(control_timeout)]
+    eps = [f"tcp/127.0.0.1:{port}" for port in free_ports(3)]
+    out, procs = tmp_path / "silent", []
+    with zenoh.open(zenoh_config(None, eps)) as s:  # the silent agent, on loopback
+        tokens = [s.liveliness().declare_token(f"cpso/silent/alive/{name}") for name in ("1", "1/ready")]
+        try:
+            for i, role in enumerate(("plant", "agent:0", "agent:2")):
+                procs.append(launch(*args, "--role", role, "--run-id", "silent", "--listen", eps[i],
+                                    "--connect", *eps[:i], "--quiet", "--no-record", "--out", out))
+            for p in procs:
+                p.communicate(timeout=90)
+                assert p.returncode == 0
+        finally:
+            for p in procs:
+                if p.poll() is None:
+                    p.kill()
+                    p.communicate()
+            for t in tokens:
+                t.undeclare()
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["ticks"] == ticks and summary["fallback_ticks"] == ticks  # robot 1's, every tick
+    assert summary["step_time_ms"]["median"] >= 1e3 * control_timeout
+    rows = np.loadtxt(out / "metrics.csv", delimiter=",", skiprows=1)
+    pose_1 = rows[:, 4 + 5:4 + 8]
+    assert (pose_1 == pose_1[0]).all() and (rows[:, 4 + 8:4 + 10] == 0).all()  # robot 1 stood still
+    assert not (rows[1:, 4:7] == rows[0, 4:7]).all()  # robot 0 moved
+    for link in ("1->0", "1->2"):
+        assert summary["messages"]["links"][link]["received"] == 0
+        assert summary["messages"]["links"][link]["missed"] == ticks * gens

@@ -1,4 +1,3 @@
-import argparse
 import math
 import tomllib
 
@@ -6,8 +5,8 @@ import numpy as np
 import pytest
 
 from broker_free_sim import faults
-from broker_free_sim.faults import (BLOCK, FaultConfig, FaultModel, LinkParams, apply_fault_flags,
-                                    lag_generations, parse_faults, parse_partition)
+from broker_free_sim.faults import (BLOCK, FailureSchedule, FaultConfig, FaultModel, LinkParams, lag_generations,
+                                    parse_faults, parse_partition)
 from broker_free_sim.scenario import ScenarioError
 
 EXAMPLE = """
@@ -249,32 +248,6 @@ def test_bad_partition_strings_raise_naming_the_flag(text):
     assert e.value.field == "--partition" and "0,1|2@10-20" in str(e.value)
 
 
-def test_flags_override_the_scenario_before_validation():
-    parser = argparse.ArgumentParser()
-    faults.add_fault_arguments(parser)
-    args = parser.parse_args(["--delay", "2", "--jitter", "0.5", "--drop", "0.1", "--burst", "0.05", "0.5",
-                              "--partition", "0|1@1-2", "--partition", "1|2@3-4"])
-    raw = {"network": {"mode": "sync", "faults": {"drop": 0.9, "partitions": ["0|2@0-1"]}}}
-    out = apply_fault_flags(raw, **faults.fault_flags(args))
-    assert raw["network"]["faults"] == {"drop": 0.9, "partitions": ["0|2@0-1"]}  # not modified
-    cfg = parse_faults(out["network"]["faults"], None, 3)
-    assert cfg.default == LinkParams(0.002, 0.0005, "uniform", 0.1, (0.05, 0.5))
-    assert [str(p) for p in cfg.partitions] == ["0|1@1-2", "1|2@3-4"]
-    assert apply_fault_flags({}) == {} and out["network"]["mode"] == "sync"
-
-
-@pytest.mark.parametrize("flags,field,flag", [({"drop": 2.0}, "network.faults.drop", "drop"),
-                                              ({"delay_ms": -1.0}, "network.faults.delay", "delay"),
-                                              ({"burst": [0.5, -0.5]}, "network.faults.burst", "burst"),
-                                              ({"partitions": ["0|1@0-1", "0|9@1-2"]},
-                                               "network.faults.partitions[1]", "partition")])
-def test_a_bad_flag_is_reported_under_its_field(flags, field, flag):
-    raw = apply_fault_flags({}, **flags)
-    with pytest.raises(ScenarioError) as e:
-        parse_faults(raw["network"]["faults"], None, 3)
-    assert e.value.field == field and faults.flag_of_field(e.value.field) == flag
-
-
 def test_lag_generations():
     assert [lag_generations(d, 0.01) for d in (0.0, 1e-6, 0.01, 0.0100001, 0.07, 0.03)] == [0, 1, 1, 2, 7, 3]
     with pytest.raises(ValueError):
@@ -288,3 +261,19 @@ def test_config_to_dict_round_trips():
     links = d.pop("links")
     assert parse_faults(d, links, 3) == cfg
     assert FaultConfig().to_dict()["burst"] == []
+
+
+def test_failure_schedule_acts_in_time_order_and_logs_what_happened(paper):
+    from broker_free_sim import scenario
+    sc = scenario.load(None, {"network.kill": ["2@1.5", "1@0.5"], "network.restart": ["1@1.0"]})
+    schedule, acted = FailureSchedule(sc.network), []
+
+    def act(what, robot):
+        acted.append((what, robot))
+        return robot != 2  # the kill of robot 2 does not happen (say it was dead already)
+
+    for k in range(20):
+        schedule.run(k, k * 0.1, act)
+    assert acted == [("kill", 1), ("restart", 1), ("kill", 2)]
+    assert schedule.events == [{"robot": 1, "event": "killed", "tick": 5, "t": 0.5},
+                               {"robot": 1, "event": "restarted", "tick": 10, "t": 1.0}]

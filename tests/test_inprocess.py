@@ -1,20 +1,25 @@
+"""The in-process runtime: its outputs, determinism, the paper's figures, and what
+communication does to a converging formation."""
+
 import csv
 import json
+import signal
 
 import numpy as np
 
 import launch
 from broker_free_sim import scenario
 from runtime.inprocess import run_inprocess
+from tests.proc_util import launch as launch_process, wait_for
 
 SUMMARY_KEYS = {"scenario", "seed", "runtime", "mode", "robots", "ticks", "duration_s", "wall_time_s",
                 "real_time_factor", "step_time_ms", "tracking_error", "formation_error"}
+SMALL = {"duration": 2.0, "swarm.particles": 30, "swarm.generations": 20}
 
 
-def run(tmp_path, name, **ov):
+def run(tmp_path, name, path=None, **ov):
     out = tmp_path / name
-    sc = scenario.load(None, {"duration": 2.0, "particles": 30, "generations": 20, **ov})
-    return run_inprocess(sc, out, quiet=True), out
+    return run_inprocess(scenario.load(path, {**SMALL, **ov}), out, quiet=True, plots=False), out
 
 
 def test_run_writes_summary_and_one_csv_row_per_tick(tmp_path):
@@ -25,8 +30,13 @@ def test_run_writes_summary_and_one_csv_row_per_tick(tmp_path):
     assert set(saved["step_time_ms"]) == {"median", "p95"}
     rows = list(csv.DictReader(open(out / "metrics.csv")))
     assert len(rows) == 20 and [int(r["tick"]) for r in rows] == list(range(20))
-    assert {"e_T", "e_F", "x_2", "y_2", "theta_2", "v_2", "omega_2"} <= rows[0].keys()
+    e_f = np.array([float(r["e_F"]) for r in rows])
     assert float(rows[0]["e_F"]) == saved["formation_error"]["initial"]
+    assert e_f[10:].mean() == saved["formation_error"]["mean_last_half"] and e_f.max() == saved["formation_error"]["max"]
+    # the row holds the state at tick k and the input applied until k + 1: the next row's pose follows
+    x, y, th, v = (np.array([float(r[f"{c}_2"]) for r in rows]) for c in ("x", "y", "theta", "v"))
+    np.testing.assert_allclose(x[1:], x[:-1] + 0.1 * np.cos(th[:-1]) * v[:-1], rtol=0, atol=1e-12)
+    np.testing.assert_allclose(y[1:], y[:-1] + 0.1 * np.sin(th[:-1]) * v[:-1], rtol=0, atol=1e-12)
 
 
 def test_same_seed_same_metrics_other_seed_other_metrics(tmp_path):
@@ -38,25 +48,58 @@ def test_same_seed_same_metrics_other_seed_other_metrics(tmp_path):
     assert a != c
 
 
-def test_launch_inprocess_cli_writes_outputs(tmp_path, capsys):
+def test_launch_cli_runs_the_same_as_the_api_and_prints_its_summary(tmp_path, capsys):
     out = tmp_path / "cli"
-    assert launch.main(["--inprocess", "--duration", "1", "--particles", "20", "--generations", "5",
-                        "--out", str(out)]) == 0
-    assert (out / "metrics.csv").exists() and (out / "summary.json").exists()
-    assert "formation e_F" in capsys.readouterr().out
+    assert launch.main(["--inprocess", "--duration", "2", "--particles", "30", "--generations", "20",
+                        "--no-record", "--out", str(out)]) == 0
+    printed = capsys.readouterr().out
+    summary, api = run(tmp_path, "api")
+    assert (out / "metrics.csv").read_text() == (api / "metrics.csv").read_text()
+    assert f"{summary['formation_error']['mean_last_half']:.4g}" in printed and str(out) in printed
 
 
 def test_ring_scenario_runs_with_named_pattern(tmp_path):
-    summary, _ = run(tmp_path, "ring", robots=5, formation="polygon", graph="ring")
+    summary, _ = run(tmp_path, "ring", **{"robots.count": 5, "formation.pattern": "polygon", "graph.kind": "ring"})
     assert summary["robots"] == 5 and summary["ticks"] == 20
+    assert summary["messages"]["sent"] == 5 * 20 * 21 and len(summary["messages"]["links"]) == 10
 
 
-def test_paper_scenario_closes_the_loop(tmp_path):
-    """Paper section 3.4, full swarm, 60 s: e_F falls from 0.21 m, e_T stays small."""
-    summary, out = run(tmp_path, "paper", duration=60.0, particles=100, generations=100)
+def test_paper_scenario_gives_its_pinned_figures(tmp_path):
+    """Paper section 3.4, full swarm, 60 s, seed 0: the deterministic figures of this
+    implementation (e_F falls from 0.2121 m). A change to the method moves them."""
+    summary, _ = run(tmp_path, "paper", duration=60.0, **{"swarm.particles": 100, "swarm.generations": 100})
     te, fe = summary["tracking_error"], summary["formation_error"]
-    assert abs(fe["initial"] - 0.2121) < 1e-3
-    assert fe["mean_last_half"] < 0.03
-    assert te["mean_last_half"] < 0.02
-    e_f = np.loadtxt(out / "metrics.csv", delimiter=",", skiprows=1, usecols=3)
-    assert e_f[-300:].max() < 0.1  # no excursion once settled
+    assert abs(fe["initial"] - 0.21213203435596428) < 1e-15
+    for got, pinned in ((te["mean_last_half"], 0.0073722679955747624), (fe["mean_last_half"], 0.026569464401258434),
+                        (fe["final"], 0.022357547172671976), (te["max"], 0.02717137688411931)):
+        assert abs(got - pinned) <= 1e-6 * pinned, (got, pinned)
+
+
+def test_cooperation_beats_no_communication_on_the_converging_scenario(tmp_path):
+    """paper_tuned, 20 s: every particle exchanged, 30 % of them lost, all of them lost.
+    Measured (seeds 0, 1): e_F 3.0-3.2e-5, 6.0-8.1e-5, 3.5-4.0e-4 m."""
+    full = {"duration": 20.0, "swarm.particles": 100, "swarm.generations": 100}
+    perfect, lossy, cut = (run(tmp_path, name, "paper_tuned", **full, **{"network.faults.drop": drop})[0]
+                           ["formation_error"]["mean_last_half"] for name, drop in (("p", 0.0), ("l", 0.3), ("c", 1.0)))
+    assert perfect < cut / 5  # cooperation, not just each robot tracking its own slot
+    assert perfect < lossy < cut / 2  # lost particles cost accuracy; what gets through still helps
+
+
+def test_ctrl_c_stops_an_inprocess_run_and_keeps_its_completed_ticks(tmp_path):
+    out = tmp_path / "run"
+    p = launch_process("--inprocess", "--duration", "600", "--quiet", "--out", out)
+    try:
+        assert wait_for(lambda: (out / "metrics.csv").exists() and len((out / "metrics.csv").read_text().splitlines()) > 5,
+                        60), "no tick was completed"
+        p.send_signal(signal.SIGINT)
+        _, err = p.communicate(timeout=30)
+    finally:
+        if p.poll() is None:
+            p.kill()
+            p.communicate()
+    assert p.returncode == 130 and "SIGINT" in err
+    summary = json.loads((out / "summary.json").read_text())
+    rows = (out / "metrics.csv").read_text().splitlines()
+    assert 5 <= summary["ticks"] == len(rows) - 1 < 6000
+    from rerun.chunk import RrdReader
+    assert len(RrdReader(out / "run.rrd").store()) > 0  # the recording was closed with its footer

@@ -66,7 +66,7 @@ def test_reference_heading_is_the_direction_of_motion(kind):
 
 
 def test_overrides_change_count_pattern_and_swarm():
-    sc = scenario.load(None, {"robots": 6, "formation": "wedge", "graph": "ring", "particles": 7,
+    sc = scenario.load(None, {"robots.count": 6, "formation.pattern": "wedge", "graph.kind": "ring", "swarm.particles": 7,
                               "duration": 3.0, "seed": 9})
     assert sc.robots == 6 and sc.formation_name == "wedge" and sc.neighbours[0] == (1, 5)
     assert (sc.swarm.particles, sc.ticks, sc.seed) == (7, 30, 9)

@@ -4,6 +4,7 @@ folder, its three outputs read back, and the flags it must refuse."""
 from __future__ import annotations
 
 import csv
+import json
 import struct
 
 import pytest
@@ -33,10 +34,11 @@ def test_tiny_sweep_succeeds_with_a_row_per_run(tiny_sweep):
     rows = rows_of(out)
     assert [(float(r["drop"]), float(r["delay_ms"]), int(r["seed"])) for r in rows] == [(d, 2.0, 0) for d in DROPS]
     assert all(r["status"] == "ok" for r in rows)
-    for r in rows:
-        assert 0 < float(r["e_F_mean_last_half"]) <= float(r["e_F_max"])
-        assert float(r["step_time_median_ms"]) > 0 and float(r["wall_s"]) > 0
-        assert (out / "runs" / f"drop{float(r['drop']):g}-delay2-seed0" / "summary.json").exists()
+    for r in rows:  # each row's figures are its run's
+        s = json.loads((out / "runs" / f"drop{float(r['drop']):g}-delay2-seed0" / "summary.json").read_text())
+        assert float(r["e_F_mean_last_half"]) == s["formation_error"]["mean_last_half"]
+        assert float(r["e_F_max"]) == s["formation_error"]["max"]
+        assert float(r["step_time_median_ms"]) == s["step_time_ms"]["median"]
 
 
 def test_only_the_lossy_links_drop_messages(tiny_sweep):

@@ -19,17 +19,24 @@ from rerun.chunk import RrdReader
 
 from broker_free_sim import scenario
 from broker_free_sim.model import rollout
-from broker_free_sim.wire import Best, Control, Metrics, State, Telemetry
+from broker_free_sim.messages import Best, Control, Metrics, State, Telemetry
 from runtime.inprocess import InProcessRun, run_inprocess
 from viz import plots
 from viz.recording import Recorder
 
 ROOT = Path(__file__).resolve().parent.parent
-SHORT = {"duration": 2.0, "particles": 20, "generations": 10}
+SHORT = {"duration": 2.0, "swarm.particles": 20, "swarm.generations": 10}
 
 
 def short_scenario():
     return scenario.load(None, SHORT)
+
+
+def record(sc, k: int, poses, e_t: float = 0.0, e_f: float = 0.0) -> Metrics:
+    """A plant record of tick k with the given poses (inputs zero, no fallback)."""
+    m = sc.robots
+    return Metrics(k, k * sc.dt, e_t, e_f, np.zeros(m), np.zeros(3), np.asarray(poses, float), np.zeros((m, 2)),
+                   np.zeros(m, np.int64))
 
 
 @pytest.fixture(scope="module")
@@ -135,7 +142,7 @@ def test_trail_keeps_the_last_trail_positions(tmp_path):
     rec = Recorder(sc, tmp_path / "trail.rrd", "trail", flush_ticks=4)
     for k in range(11):  # x = k: the trail's x values name the ticks it holds
         poses = np.array(sc.initial_poses) + [k, 0.0, 0.0]
-        rec.log_message(Metrics(k, k * sc.dt, 0.0, 0.0, np.zeros(3), np.zeros(3), poses))
+        rec.log_message(record(sc, k, poses))
     rec.close()
     robot = temporal(tmp_path / "trail.rrd")["/world/robots/0"]
     for k, held in ((0, [0]), (1, [0, 1]), (2, [0, 1, 2]), (5, [3, 4, 5]), (10, [8, 9, 10])):
@@ -230,13 +237,12 @@ import os, signal, sys
 from pathlib import Path
 import numpy as np
 from broker_free_sim import scenario
-from broker_free_sim.wire import Metrics
+from tests.test_viz import record
 from viz.recording import Recorder
 sc = scenario.load(None, {"duration": 2.0})
 rec = Recorder(sc, Path(sys.argv[1]), "killed", flush_ticks=5)
-ref, poses = np.zeros(3), np.array(sc.initial_poses)
 for k in range(12):  # flushes after ticks 4 and 9
-    rec.log_message(Metrics(k, k * sc.dt, 0.01 * k, 0.02 * k, np.zeros(3), ref, poses))
+    rec.log_message(record(sc, k, sc.initial_poses, 0.01 * k, 0.02 * k))
 os.kill(os.getpid(), signal.SIGKILL)  # no close, no atexit, no time for background writers
 """
 
@@ -270,17 +276,19 @@ def png_size(path: Path) -> tuple[int, int]:
     return struct.unpack(">II", data[16:24])
 
 
-def test_plots_are_pngs_of_the_fixed_size_with_content(tmp_path):
+def test_plots_draw_the_runs_paths_and_errors(tmp_path):
     sc = short_scenario()
-    run_inprocess(sc, tmp_path, quiet=True)
-    paths = plots.make_plots(tmp_path)
-    assert [p.name for p in paths] == ["trajectories.png", "errors.png"]
-    for p in paths:
+    run_inprocess(sc, tmp_path, quiet=True, plots=False)
+    cols = plots.load_metrics(tmp_path / "metrics.csv")
+    traj = plots.trajectories_figure(sc, cols).axes[0]
+    paths = [line.get_xydata() for line in traj.lines if line.get_linestyle() == "-" and len(line.get_xydata()) == 20]
+    for j in range(sc.robots):  # each robot's path, tick by tick
+        assert any(np.array_equal(p, np.column_stack([cols[f"x_{j}"], cols[f"y_{j}"]])) for p in paths), j
+    top, bottom = plots.errors_figure(sc, cols).axes
+    np.testing.assert_array_equal(top.lines[0].get_xydata(), np.column_stack([cols["t"], cols["e_T"]]))
+    np.testing.assert_array_equal(bottom.lines[0].get_xydata(), np.column_stack([cols["t"], cols["e_F"]]))
+    for p in plots.make_plots(tmp_path):
         assert png_size(p) == (1200, 800)
-        rgb = (mpimg.imread(p)[..., :3] * 255).astype(np.uint32)
-        colours = np.unique((rgb[..., 0] << 16) | (rgb[..., 1] << 8) | rgb[..., 2])
-        assert len(colours) > 20  # lines, markers, text, antialiasing: not a blank canvas
-        assert (rgb.min(axis=-1) < 200).mean() > 0.005  # and more than a frame of ink
 
 
 def test_plots_cli_remakes_figures_and_exits_2_on_a_bad_folder(tmp_path, capsys):
@@ -290,7 +298,7 @@ def test_plots_cli_remakes_figures_and_exits_2_on_a_bad_folder(tmp_path, capsys)
     with pytest.raises(SystemExit) as empty:
         plots.main([str(tmp_path)])
     assert empty.value.code == 2 and "no metrics.csv" in capsys.readouterr().err
-    run_inprocess(scenario.load(None, {"duration": 0.5, "particles": 10, "generations": 3}), tmp_path, quiet=True)
+    run_inprocess(scenario.load(None, {"duration": 0.5, "swarm.particles": 10, "swarm.generations": 3}), tmp_path, quiet=True)
     pngs = [tmp_path / "trajectories.png", tmp_path / "errors.png"]
     for p in pngs:
         p.unlink(missing_ok=True)

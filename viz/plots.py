@@ -60,8 +60,8 @@ def make_plots(run_dir: Path) -> list[Path]:
         raise RunDirError(f"{run_dir / 'metrics.csv'}: no column(s) {', '.join(missing)} for the "
                           f"scenario's {sc.robots} robots")
     out = [run_dir / "trajectories.png", run_dir / "errors.png"]
-    _trajectories(sc, cols).savefig(out[0], dpi=DPI)
-    _errors(sc, cols).savefig(out[1], dpi=DPI)
+    trajectories_figure(sc, cols).savefig(out[0], dpi=DPI)
+    errors_figure(sc, cols).savefig(out[1], dpi=DPI)
     return out
 
 
@@ -73,7 +73,7 @@ def make_plots_or_warn(run_dir: Path) -> None:
         print(f"launch.py: warning: could not draw the plots: {e}", file=sys.stderr)
 
 
-def _trajectories(sc, cols) -> Figure:
+def trajectories_figure(sc, cols) -> Figure:
     """Fig. 2: reference, paths, formation snapshots every SNAPSHOT_EVERY s, centre dots."""
     fig = Figure(figsize=FIGSIZE, dpi=DPI)
     ax = fig.add_subplot()
@@ -103,7 +103,7 @@ def _trajectories(sc, cols) -> Figure:
     return fig
 
 
-def _errors(sc, cols) -> Figure:
+def errors_figure(sc, cols) -> Figure:
     """Fig. 3: tracking error e_T and formation error e_F over time."""
     fig = Figure(figsize=FIGSIZE, dpi=DPI)
     top, bottom = fig.subplots(2, 1, sharex=True)

@@ -22,7 +22,7 @@ import rerun.blueprint as rrb
 
 from broker_free_sim.model import rollout
 from broker_free_sim.scenario import Scenario
-from broker_free_sim.wire import Best, Control, Metrics, State, Telemetry
+from broker_free_sim.messages import Best, Control, Metrics, State, Telemetry
 
 APPLICATION_ID = "formation-mpc"
 POSE_HISTORY = 64  # ticks of poses kept for controls that arrive after a later state
@@ -243,11 +243,9 @@ class Recorder:
 
     def _on_metrics(self, mt: Metrics) -> None:
         k = mt.tick
-        if len(mt.poses) == self.m:
-            for j in range(self.m):
-                self._set_pose(j, k, mt.poses[j])
-        if len(mt.fallback) == self.m:
-            self._warn_fallbacks(k, np.asarray(mt.fallback, bool))
+        for j in range(self.m):
+            self._set_pose(j, k, mt.poses[j])
+        self._warn_fallbacks(k, np.asarray(mt.fallback, bool))
         p = self.poses
         xy = p[:, :2].copy()
         heading = self.arrow_length * np.column_stack([np.cos(p[:, 2]), np.sin(p[:, 2])])

@@ -21,29 +21,21 @@ def run_logger(scenario, run_id: str, listen, connect, ready_timeout: float, rec
     def log(key, msg):
         recorder.log_message(msg)
 
-    def note_liveliness():
-        for name, alive in node.changes:
-            if name.isdigit():
-                recorder.warn(f"robot {name} {'joined' if alive else 'lost'}")
-        node.changes.clear()
+    def on_alive(name: str, alive: bool):
+        if name.isdigit():
+            recorder.warn(f"robot {name} {'joined' if alive else 'lost'}")
 
     try:
-        with Node(scenario, run_id, listen, connect, report_changes=True) as node:
+        with Node(scenario, run_id, listen, connect) as node:
             for key in ("state/*", "control/*", "telemetry/*", "metrics"):
                 node.bus.subscribe(key)
             node.bus.watch_alive("alive/**")
             node.bus.declare_alive("logger")
             node.wait_for_peers({"plant"}, ready_timeout, log)
             node.bus.declare_alive("logger/ready")
-            node.changes.clear()  # the joins before tick 0 are no events
-            while "plant" in node.alive:
-                node.pump(log, 0.2)
-                if node.changes:
-                    note_liveliness()
-            deadline = time.monotonic() + 0.5  # telemetry of the last tick may trail the plant
-            while time.monotonic() < deadline:
-                node.pump(log, 0.05)
-            note_liveliness()
+            node.on_alive = on_alive  # the joins before tick 0 are no events
+            node.pump_until(log, lambda: "plant" not in node.alive)
+            node.pump_until(log, deadline=time.monotonic() + 0.5)  # telemetry of the last tick may trail the plant
             if node.rejects.count:
                 recorder.warn(f"logger rejected {node.rejects.count} malformed message(s)")
     finally:

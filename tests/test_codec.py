@@ -1,4 +1,4 @@
-"""The wire format: exact round trips, and untrusted bytes either decode to a valid message or raise DecodeError."""
+"""The codec: exact round trips, and untrusted bytes either decode to a valid message or raise DecodeError."""
 
 from __future__ import annotations
 
@@ -13,10 +13,11 @@ import msgpack
 import numpy as np
 import pytest
 
-from broker_free_sim import scenario, wire
+from broker_free_sim import messages as msgs
+from broker_free_sim import scenario
 from broker_free_sim.bus import LocalBus
-from broker_free_sim.wire import (KINDS, MAX_MESSAGE_BYTES, Best, Control, DecodeError, Decoder, Metrics, RejectLog,
-                                  State, Telemetry, encode)
+from broker_free_sim.codec import MAX_MESSAGE_BYTES, DecodeError, Decoder, RejectLog, encode
+from broker_free_sim.messages import KINDS, Best, Control, Metrics, State, Telemetry
 from runtime.inprocess import InProcessRun
 
 RUN = "run-7f3a"
@@ -55,8 +56,8 @@ def messages() -> dict[str, object]:
                                endpoints=np.array([[0.1, 0.2], [-0.0, 5.0], [1e300, -1e-300]])),
         "telemetry_empty": Telemetry(0, 0, np.zeros(0), np.zeros(0), 0.0, 0.0),
         "metrics": Metrics(12, 1.2, 0.007, 0.016, np.array([0.01, 0.0, 0.02]), np.array([1.0, 2.0, -0.5]),
-                           np.arange(9.0).reshape(3, 3), i8(0, 1, 0)),
-        "metrics_defaults": Metrics(0, 0.0, 0.0, 0.0, np.zeros(3)),
+                           np.arange(9.0).reshape(3, 3), np.array([[V_MAX, 0.5], [0.0, -OMEGA_MAX], [-0.0, 1e-3]]),
+                           i8(0, 1, 0)),
     }
 
 
@@ -75,8 +76,8 @@ def assert_identical(a, b):
         assert bits(getattr(a, f.name)) == bits(getattr(b, f.name)), f.name
 
 
-def raw_of(msg, seq=0) -> dict:
-    return msgpack.unpackb(encode(msg, RUN, seq))
+def raw_of(msg) -> dict:
+    return msgpack.unpackb(encode(msg, RUN))
 
 
 def pack(d) -> bytes:
@@ -89,7 +90,7 @@ def pack(d) -> bytes:
 @pytest.mark.parametrize("name", list(messages()))
 def test_every_kind_round_trips_bit_for_bit(decoder, name):
     msg = messages()[name]
-    out = decoder.decode(encode(msg, RUN, seq=5))
+    out = decoder.decode(encode(msg, RUN), msg.key())
     assert_identical(out, msg)
     for f in fields(out):
         value = getattr(out, f.name)
@@ -97,14 +98,30 @@ def test_every_kind_round_trips_bit_for_bit(decoder, name):
             assert value.flags.writeable and value.flags.c_contiguous and value.dtype.isnative
 
 
-def test_header_names_kind_sender_generation_and_sequence():
+def test_wire_keys_are_the_header_and_the_field_names():
+    for msg in messages().values():
+        h = raw_of(msg)
+        assert list(h) == ["schema", "kind", "run"] + [f.name for f in fields(msg)]
+        assert (h["schema"], h["kind"], h["run"]) == (msgs.SCHEMA_VERSION, type(msg).__name__.lower(), RUN)
     best, state = messages()["best_last"], messages()["state"]
-    h = raw_of(best, seq=99)
-    assert (h["v"], h["kind"], h["run"], h["from"], h["tick"], h["gen"], h["seq"]) == (
-        wire.SCHEMA_VERSION, "best", RUN, 0, 3, GENERATIONS, 2**40)  # Best's own seq wins
-    h = raw_of(state, seq=99)
-    assert (h["kind"], h["from"], h["robot"], h["gen"], h["seq"]) == ("state", "plant", 2, 0, 99)
-    assert h["pose"] == ["<f8", [3], state.pose.tobytes()]
+    h = raw_of(best)
+    assert (h["robot"], h["tick"], h["generation"], h["seq"], h["final"]) == (0, 3, GENERATIONS, 2**40, True)
+    assert raw_of(state)["pose"] == ["<f8", [3], state.pose.tobytes()]
+
+
+def test_link_counts_are_telemetrys_counters():
+    assert msgs.LINK_COUNTS == ("received", "dropped", "late", "missed")
+
+
+def test_a_message_must_come_on_its_own_key(decoder):
+    data = encode(messages()["best_last"], RUN)  # robot 0's best
+    assert decoder.decode(data, "best/0").robot == 0
+    for key in ("best/1", "control/0", "state/0", "metrics"):
+        with pytest.raises(DecodeError, match="sent on"):
+            decoder.decode(data, key)
+    assert decoder.decode(encode(messages()["metrics"], RUN), "metrics").tick == 12
+    with pytest.raises(DecodeError, match="sent on"):
+        decoder.decode(encode(messages()["state"], RUN), "state/1")  # robot 2's state
 
 
 def test_nan_payload_and_signed_zero_survive(decoder):
@@ -137,14 +154,14 @@ def test_decoder_for_scenario_takes_the_limits_of_the_scenario(paper):
 
 
 def test_every_message_of_an_inprocess_run_decodes_to_itself():
-    sc = scenario.load(None, {"duration": 0.5, "particles": 10, "generations": 5})
+    sc = scenario.load(None, {"duration": 0.5, "swarm.particles": 10, "swarm.generations": 5})
     bus, sent = LocalBus(), []
     bus.subscribe("**", sent.append)
     InProcessRun(sc, bus).run()
     decoder = Decoder.for_scenario(sc, RUN)
     assert {type(m) for m in sent} == set(KINDS.values())
     for m in sent:
-        assert_identical(decoder.decode(encode(m, RUN)), m)
+        assert_identical(decoder.decode(encode(m, RUN), m.key()), m)
 
 
 # ---------------------------------------------------------------- malformed input
@@ -154,7 +171,6 @@ def mutated(name: str, **changes) -> bytes:
     """A valid message of `messages()[name]` with header or body keys changed (None: removed)."""
     d = raw_of(messages()[name])
     for k, v in changes.items():
-        k = {"from_": "from"}.get(k, k)
         if v is None:
             del d[k]
         else:
@@ -185,34 +201,35 @@ MALFORMED = {
     "random_garbage": (np.random.default_rng(3).bytes(300), "undecodable"),
     "a_pickle": (pickle.dumps(messages()["best_last"]), "undecodable"),
     "not_bytes": ("a str", "undecodable"),
-    "a_list": (pack([1, "best", RUN]), "not a map"),
+    "a_list": (pack([2, "best", RUN]), "not a map"),
     "an_int": (pack(7), "not a map"),
     "extra_key": (mutated("best_last", extra=1), "extra keys"),
     "missing_key": (mutated("best_last", final=None), "missing keys"),
     "missing_kind": (mutated("best_last", kind=None), "unknown kind"),
     "unknown_kind": (mutated("best_last", kind="bestest"), "unknown kind"),
     "kind_not_a_str": (mutated("best_last", kind=1), "unknown kind"),
-    "version_99": (mutated("best_last", v=99), "schema version"),
-    "version_as_bool": (mutated("best_last", v=True), "schema version"),
-    "missing_version": (mutated("best_last", v=None), "schema version"),
+    "version_99": (mutated("best_last", schema=99), "schema version"),
+    "version_1": (mutated("best_last", schema=1), "schema version"),
+    "version_as_bool": (mutated("best_last", schema=True), "schema version"),
+    "missing_version": (mutated("best_last", schema=None), "schema version"),
     "wrong_run_id": (mutated("best_last", run="run-other"), "run id"),
     "run_id_bytes": (mutated("best_last", run=RUN.encode()), "run id"),
     "long_run_id": (mutated("best_last", run="r" * 10_000), "undecodable"),
-    "robot_7_of_3": (mutated("best_last", from_=7), "robot 7"),
-    "robot_negative": (mutated("control", from_=-1), "robot -1"),
-    "robot_as_str": (mutated("control", from_="2"), "robot"),
+    "robot_7_of_3": (mutated("best_last", robot=7), "robot 7"),
+    "robot_negative": (mutated("control", robot=-1), "robot -1"),
+    "robot_as_str": (mutated("control", robot="2"), "robot"),
     "state_robot_7_of_3": (mutated("state", robot=7), "robot 7"),
-    "state_not_from_plant": (mutated("state", from_=0), "expected 'plant'"),
-    "metrics_not_from_plant": (mutated("metrics", from_="plant2"), "expected 'plant'"),
+    "metrics_with_a_robot": (mutated("metrics", robot=0), "extra keys"),
     "negative_tick": (mutated("best_last", tick=-1), "tick"),
     "tick_beyond_int64": (mutated("best_last", tick=2**64 - 1), "tick"),
     "tick_as_float": (mutated("best_last", tick=3.0), "tick"),
     "tick_as_bool": (mutated("best_last", tick=True), "tick"),
-    "robot_as_bool": (mutated("best_last", from_=True), "robot"),
-    "generation_above_G": (mutated("best_last", gen=GENERATIONS + 1), "generation"),
-    "generation_negative": (mutated("best_last", gen=-1), "generation"),
-    "generation_on_a_control": (mutated("control", gen=1), "generation"),
+    "robot_as_bool": (mutated("best_last", robot=True), "robot"),
+    "generation_above_G": (mutated("best_last", generation=GENERATIONS + 1), "generation"),
+    "generation_negative": (mutated("best_last", generation=-1), "generation"),
+    "generation_on_a_control": (mutated("control", generation=1), "extra keys"),
     "negative_seq": (mutated("best_last", seq=-5), "seq"),
+    "seq_on_a_state": (mutated("state", seq=1), "extra keys"),
     "final_as_int": (mutated("best_last", final=1), "final"),
     "cost_as_int": (mutated("best_last", cost=1), "cost"),
     "cost_nan_after_gen0": (mutated("best_last", cost=math.nan), "cost"),
@@ -232,7 +249,10 @@ MALFORMED = {
     "shape_not_a_list": (mutated("best_last", pose=["<f8", 3, bytes(24)]), "shape"),
     "shape_huge": (mutated("metrics", poses=array("<f8", [2**62, 0], b"")), "shape"),
     "slot_error_not_per_robot": (mutated("metrics", slot_error=array("<f8", [2], bytes(16))), "shape"),
-    "poses_wrong_rows": (mutated("metrics", poses=array("<f8", [2, 3], bytes(48))), "rows"),
+    "poses_wrong_rows": (mutated("metrics", poses=array("<f8", [2, 3], bytes(48))), "shape"),
+    "inputs_not_pairs": (mutated("metrics", inputs=array("<f8", [3, 3], bytes(72))), "shape"),
+    "nan_in_inputs": (mutated("metrics", inputs=array("<f8", [3, 2], f8(0.0, 0.0, math.nan, 0.0, 0.0, 0.0))),
+                      "non-finite"),
     "endpoints_not_pairs": (mutated("telemetry", endpoints=array("<f8", [3], bytes(24))), "shape"),
     "buffer_short": (mutated("best_last", plan=array("<f8", [18], PLAN.tobytes()[:-1])), "bytes of data for shape"),
     "buffer_long": (mutated("best_last", pose=array("<f8", [3], bytes(32))), "32 bytes of data for shape [3]"),
@@ -253,14 +273,14 @@ MALFORMED = {
                        "outside"),
     "plan_inf": (mutated("control", plan=array("<f8", [18], np.r_[PLAN[:9], math.inf, PLAN[10:]].tobytes())),
                  "outside"),
-    "control_v_outside": (mutated("control", input=[V_MAX * 1.01, 0.0]), "outside"),
-    "control_omega_nan": (mutated("control", input=[0.0, math.nan]), "omega"),
-    "control_input_as_int": (mutated("control", input=[1, 0.0]), "v:"),
-    "control_input_short": (mutated("control", input=[1.0]), "not [v, omega]"),
+    "control_v_outside": (mutated("control", v=V_MAX * 1.01), "v: 10.1 is not a finite float within +-10"),
+    "control_omega_outside": (mutated("control", omega=-4.0), "omega:"),
+    "control_omega_nan": (mutated("control", omega=math.nan), "omega"),
+    "control_v_as_int": (mutated("control", v=1), "v:"),
     "state_negative_time": (mutated("state", t=-0.1), "t:"),
     "metrics_negative_error": (mutated("metrics", e_F=-1e-3), "e_F"),
     "metrics_fallback_2": (mutated("metrics", fallback=array("<i8", [3], np.array([0, 2, 0]).tobytes())),
-                           "fallback"),
+                           "fallback: a value above 1"),
     "telemetry_neighbour_7": (mutated("telemetry", neighbours=array("<i8", [2], np.array([0, 7]).tobytes())),
                               "neighbours"),
     "telemetry_neighbour_self": (mutated("telemetry", neighbours=array("<i8", [2], np.array([0, 1]).tobytes())),
@@ -271,10 +291,10 @@ MALFORMED = {
     "telemetry_age_below_minus_1": (mutated("telemetry", age=array("<i8", [2], np.array([-2, 0]).tobytes())),
                                     "below -1"),
     "telemetry_more_generations_than_G": (mutated("telemetry_empty", best_cost=array("<f8", [101], bytes(808)),
-                                                  spread=array("<f8", [101], bytes(808))), "generations"),
+                                                  spread=array("<f8", [101], bytes(808))), "best_cost: shape"),
     "telemetry_spread_length": (mutated("telemetry", spread=array("<f8", [2], bytes(16))), "shape"),
     "telemetry_too_many_endpoints": (mutated("telemetry_empty", endpoints=array("<f8", [101, 2], bytes(1616))),
-                                     "endpoints"),
+                                     "endpoints: shape"),
     "telemetry_sent_negative": (mutated("telemetry", sent=-1), "sent"),
     "oversize": (mutated("best_last", pose=array("<f8", [3], bytes(MAX_MESSAGE_BYTES))), "exceeds"),
     "ext_type": (mutated("best_last", cost=msgpack.ExtType(5, b"x")), "max_ext_len"),
@@ -296,9 +316,9 @@ def test_malformed_input_raises_decode_error(decoder, name):
 
 
 def test_generation_zero_alone_may_carry_a_nan_cost(decoder):
-    assert math.isnan(decoder.decode(mutated("best_last", gen=0, cost=math.nan)).cost)
+    assert math.isnan(decoder.decode(mutated("best_last", generation=0, cost=math.nan)).cost)
     with pytest.raises(DecodeError, match="cost"):
-        decoder.decode(mutated("best_last", gen=1, cost=math.nan))
+        decoder.decode(mutated("best_last", generation=1, cost=math.nan))
 
 
 def test_bounds_allow_a_rounding_error_but_no_more(decoder):
@@ -334,8 +354,8 @@ class Clock:
 
 def test_reject_log_warns_at_most_once_per_interval(caplog):
     clock = Clock()
-    log = RejectLog(logging.getLogger("test_wire.rejects"), interval_s=1.0, clock=clock)
-    with caplog.at_level(logging.WARNING, logger="test_wire.rejects"):
+    log = RejectLog(logging.getLogger("test_codec.rejects"), interval_s=1.0, clock=clock)
+    with caplog.at_level(logging.WARNING, logger="test_codec.rejects"):
         for k in range(5):  # within one interval: one line, for the first
             clock.now = 100.0 + 0.2 * k
             log.reject(f"reason {k}", "best/1")
@@ -361,7 +381,7 @@ def test_reject_log_warns_at_most_once_per_interval(caplog):
 
 ODD_VALUES = [None, True, False, 0, -1, 1, 3, 2**63, -(2**63), 2**64 - 1, 0.0, -0.0, 1.5, math.nan, math.inf,
               -math.inf, 1e308, "", "plant", "best", RUN, "<f8", "<i8", "|O", b"", b"\x00" * 8, [], [3], ["<f8", [3]],
-              ["<f8", [3], bytes(24)], ["<f8", [1, 2], bytes(16)], ["<i8", [2], bytes(16)], {}, {"v": 1},
+              ["<f8", [3], bytes(24)], ["<f8", [1, 2], bytes(16)], ["<i8", [2], bytes(16)], {}, {"schema": 2},
               msgpack.ExtType(1, b"")]
 
 

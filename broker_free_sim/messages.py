@@ -1,0 +1,195 @@
+"""The messages of a run, each declared once.
+
+A message is a frozen dataclass; every field carries a `spec` in its metadata saying what
+it holds on the wire: its type, its shape and its bounds. The codec (`codec.py`) derives
+the wire keys (the field names), the encoding and every check of untrusted bytes from
+these declarations; `key()` gives the bus key a message travels on. Adding a field is
+one line here.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field, fields
+
+import numpy as np
+
+SCHEMA_VERSION = 2  # 2: wire keys are the field names; no header sender, generation or seq
+
+
+# ---------------------------------------------------------------- field specs
+# Shape dimensions: an int; a limit of the run ("robots", "plan_len"); "<=limit" (any
+# length up to it); "=field" (the length of an earlier field); None (any length, capped).
+# Limits come from the scenario: robots, plan_len, generations, particles, v_max, omega_max.
+
+
+@dataclass(frozen=True)
+class Int:
+    """An int >= lo; `below` a limit (a robot id) or `upto` one (a generation)."""
+
+    lo: int = 0
+    below: str | None = None
+    upto: str | None = None
+
+
+@dataclass(frozen=True)
+class Real:
+    """A finite float; `bound`: |x| <= that limit; NaN allowed at generation 0 if `nan_at_start`."""
+
+    nonneg: bool = False
+    bound: str | None = None
+    nan_at_start: bool = False
+
+
+@dataclass(frozen=True)
+class Flag:
+    """A bool."""
+
+
+@dataclass(frozen=True)
+class Floats:
+    """A float64 array of `shape`, finite; non-negative if `nonneg`."""
+
+    shape: tuple
+    nonneg: bool = False
+
+
+@dataclass(frozen=True)
+class Ints:
+    """An int64 array of `shape` with values in [lo, hi]; `robot_ids`: distinct robots other than the sender."""
+
+    shape: tuple
+    lo: int = 0
+    hi: int | None = None
+    robot_ids: bool = False
+
+
+@dataclass(frozen=True)
+class Plan:
+    """A plan [v(1..N-1), omega(1..N-1)] (eq. 7) within |v| <= v_max, |omega| <= omega_max."""
+
+
+@dataclass(frozen=True)
+class Pose:
+    """A finite pose (x, y, theta)."""
+
+
+def spec(s, **kw):
+    """A dataclass field declared with its wire spec (`link_count=True`: a per-link counter)."""
+    meta = {"spec": s}
+    if kw.pop("link_count", False):
+        meta["link_count"] = True
+    return field(metadata=meta, **kw)
+
+
+def _ints0():
+    return np.zeros(0, np.int64)
+
+
+def _floats0(*shape):
+    return lambda: np.zeros(shape or (0,))
+
+
+ROBOT, COUNT = Int(below="robots"), Int()
+PER_LINK = ("=neighbours",)
+
+
+# ---------------------------------------------------------------- messages
+
+
+@dataclass(frozen=True, slots=True)
+class State:
+    """Plant -> agent j: the pose of robot j at tick k."""
+
+    robot: int = spec(ROBOT)
+    tick: int = spec(COUNT)
+    t: float = spec(Real(nonneg=True))
+    pose: np.ndarray = spec(Pose())
+
+    def key(self) -> str:
+        return f"state/{self.robot}"
+
+
+@dataclass(frozen=True, slots=True)
+class Best:
+    """Agent j -> neighbours: the global best of generation l of tick k (l = 0: the warm start)."""
+
+    robot: int = spec(ROBOT)
+    tick: int = spec(COUNT)
+    generation: int = spec(Int(upto="generations"))
+    pose: np.ndarray = spec(Pose())  # robot j's pose at tick k, the plan's starting point
+    plan: np.ndarray = spec(Plan())
+    cost: float = spec(Real(nonneg=True, nan_at_start=True))
+    final: bool = spec(Flag(), default=False)  # the last generation of the tick: nobody waits for a reply
+    seq: int = spec(COUNT, default=0)  # the sender's message number: the fault model's draws key on it
+
+    def key(self) -> str:
+        return f"best/{self.robot}"
+
+
+@dataclass(frozen=True, slots=True)
+class Control:
+    """Agent j -> plant: the first input of the best plan, and the whole plan."""
+
+    robot: int = spec(ROBOT)
+    tick: int = spec(COUNT)
+    v: float = spec(Real(bound="v_max"))
+    omega: float = spec(Real(bound="omega_max"))
+    plan: np.ndarray = spec(Plan())
+    cost: float = spec(Real(nonneg=True))
+
+    def key(self) -> str:
+        return f"control/{self.robot}"
+
+
+@dataclass(frozen=True, slots=True)
+class Telemetry:
+    """Agent j, per tick: convergence of its swarm, its time split and its links' counts.
+
+    The per-link arrays are indexed like `neighbours` (the senders, robot ids) and count
+    this tick only: received (delivered after the fault model), dropped (by the fault
+    model), late (arrived after the generation it was meant for), missed (generations
+    that went on without that neighbour's particle); age is how old, in ticks, the
+    neighbour's plan used at the end of the tick was (-1: none ever received).
+    """
+
+    robot: int = spec(ROBOT)
+    tick: int = spec(COUNT)
+    best_cost: np.ndarray = spec(Floats(("<=generations",), nonneg=True))  # global best after each generation
+    spread: np.ndarray = spec(Floats(("=best_cost",), nonneg=True))  # RMS particle distance from the mean
+    compute_s: float = spec(Real(nonneg=True))
+    wait_s: float = spec(Real(nonneg=True))
+    sent: int = spec(COUNT, default=0)
+    rejected: int = spec(COUNT, default=0)
+    neighbours: np.ndarray = spec(Ints((None,), robot_ids=True), default_factory=_ints0)
+    received: np.ndarray = spec(Ints(PER_LINK), default_factory=_ints0, link_count=True)
+    dropped: np.ndarray = spec(Ints(PER_LINK), default_factory=_ints0, link_count=True)
+    late: np.ndarray = spec(Ints(PER_LINK), default_factory=_ints0, link_count=True)
+    missed: np.ndarray = spec(Ints(PER_LINK), default_factory=_ints0, link_count=True)
+    age: np.ndarray = spec(Ints(PER_LINK, lo=-1), default_factory=_ints0)
+    endpoints: np.ndarray = spec(Floats(("<=particles", 2)), default_factory=_floats0(0, 2))  # particles' end points
+
+    def key(self) -> str:
+        return f"telemetry/{self.robot}"
+
+
+@dataclass(frozen=True, slots=True)
+class Metrics:
+    """Plant, per tick k: the record of the tick. The errors and poses at k, the inputs
+    applied over [k, k+1), and which of them were the plant's fallback."""
+
+    tick: int = spec(COUNT)
+    t: float = spec(Real(nonneg=True))
+    e_T: float = spec(Real(nonneg=True))
+    e_F: float = spec(Real(nonneg=True))
+    slot_error: np.ndarray = spec(Floats(("robots",), nonneg=True))  # distance of each robot from its slot
+    reference: np.ndarray = spec(Pose())  # X_r at t
+    poses: np.ndarray = spec(Floats(("robots", 3)))
+    inputs: np.ndarray = spec(Floats(("robots", 2)))  # (v, omega) applied until tick k + 1
+    fallback: np.ndarray = spec(Ints(("robots",), hi=1))  # 1: the input was the fallback
+
+    def key(self) -> str:
+        return "metrics"
+
+
+KINDS = {cls.__name__.lower(): cls for cls in (State, Best, Control, Telemetry, Metrics)}
+LINK_COUNTS = tuple(f.name for f in fields(Telemetry) if f.metadata.get("link_count"))

@@ -1,0 +1,185 @@
+"""The command line, shared by launch.py and the benchmarks: the scenario flags (one table
+that builds the options, applies them and names the flag behind a bad field), the
+progress bar and the summary table on the terminal, the default output folder."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable
+
+from broker_free_sim.faults import JITTER_DISTRIBUTIONS
+from broker_free_sim.formation import GRAPHS, PATTERNS
+from broker_free_sim.scenario import MODES, ScenarioError
+
+
+@dataclass(frozen=True)
+class Flag:
+    """A command-line flag that sets one scenario field (before validation)."""
+
+    name: str  # the flag without its dashes
+    field: str  # the dotted scenario field it sets
+    help: str
+    type: Callable = float
+    metavar: str | None = None
+    choices: tuple | None = None
+    nargs: int | None = None
+    repeat: bool = False  # may be given again; the values replace the scenario's list
+    scale: float = 1.0  # flag units -> scenario units (ms -> s)
+    group: str = "scenario overrides"
+
+    @property
+    def dest(self) -> str:
+        return self.name.replace("-", "_")
+
+    def to_field(self, value):
+        """The scenario value of a parsed flag value."""
+        if self.scale == 1.0 or value is None:
+            return value
+        return [x * self.scale for x in value] if isinstance(value, list) else value * self.scale
+
+
+FAULTS = "communication faults (robot-to-robot links; seeded, reproducible)"
+FAILURES = "agent failures and real time (distributed runtime)"
+FLAGS = (
+    Flag("duration", "duration", "simulated seconds", metavar="S"),
+    Flag("seed", "seed", "run seed (every random draw derives from it)", int),
+    Flag("particles", "swarm.particles", "particles per swarm", int, "N"),
+    Flag("generations", "swarm.generations", "PSO generations per control step", int, "N"),
+    Flag("robots", "robots.count", "number of robots; they start on their formation slots (named pattern)",
+         int, "N"),
+    Flag("formation", "formation.pattern", "named formation pattern", str, choices=PATTERNS),
+    Flag("graph", "graph.kind", "neighbour graph", str, choices=GRAPHS),
+    Flag("mode", "network.mode", "exchange mode: sync (wait for every neighbour's particle, bounded by the "
+         "timeout), async (never wait), realtime (wall-clock plant)", str, choices=MODES),
+    Flag("exchange-timeout", "network.exchange_timeout",
+         "sync: the longest wait for a neighbour's particle of a generation, s (default 0.5)", metavar="S"),
+    Flag("control-timeout", "network.control_timeout",
+         "the plant's longest wait for a robot's control before it applies the fallback, s (default 5)",
+         metavar="S"),
+    Flag("delay", "network.faults.delay", "fixed delay of every robot-to-robot link, ms", metavar="MS",
+         scale=1e-3, group=FAULTS),
+    Flag("jitter", "network.faults.jitter", "jitter added to the delay, ms", metavar="MS", scale=1e-3,
+         group=FAULTS),
+    Flag("jitter-distribution", "network.faults.jitter_distribution",
+         "uniform on [0, jitter], |N(0, jitter)|, or exponential of mean jitter", str,
+         choices=JITTER_DISTRIBUTIONS, group=FAULTS),
+    Flag("drop", "network.faults.drop", "independent loss probability per message", metavar="P", group=FAULTS),
+    Flag("burst", "network.faults.burst",
+         "Gilbert-Elliott burst loss: good->bad and bad->good probabilities per message",
+         metavar=("P_ENTER", "P_EXIT"), nargs=2, group=FAULTS),
+    Flag("partition", "network.faults.partitions", "cut links between groups in a time window, e.g. "
+         "'0,1|2@10-20' (robots {0,1} and {2} for 10 <= t < 20 s); repeatable, replaces the scenario's",
+         str, "SPEC", repeat=True, group=FAULTS),
+    Flag("kill", "network.kill", "SIGKILL robot ROBOT's agent at simulated time T s (repeatable)", str,
+         "ROBOT@T", repeat=True, group=FAILURES),
+    Flag("restart", "network.restart", "start robot ROBOT's agent again at simulated time T s (repeatable)",
+         str, "ROBOT@T", repeat=True, group=FAILURES),
+    Flag("speed", "network.speed", "realtime mode: wall-clock speed-up of the plant (default 1)", metavar="X",
+         group=FAILURES),
+    Flag("compute-budget", "network.compute_budget",
+         "realtime mode: agents' compute budget per tick, s (default 0.8 dt / speed)", metavar="S",
+         group=FAILURES),
+)
+FLAG_OF_FIELD = {f.field: f for f in FLAGS}
+
+
+def add_scenario_flags(parser: argparse.ArgumentParser, flags=FLAGS) -> None:
+    """One option per flag, in argument groups by topic."""
+    groups: dict[str, argparse._ArgumentGroup] = {}
+    for f in flags:
+        if f.group not in groups:
+            groups[f.group] = parser.add_argument_group(f.group)
+        kw = {"dest": f.dest, "type": f.type, "help": f.help}
+        if f.choices:
+            kw["choices"] = f.choices
+        if f.metavar:
+            kw["metavar"] = f.metavar
+        if f.nargs:
+            kw["nargs"] = f.nargs
+        if f.repeat:
+            kw["action"] = "append"
+        groups[f.group].add_argument(f"--{f.name}", **kw)
+
+
+def overrides(args, flags=FLAGS) -> dict:
+    """{dotted field: value} of the scenario flags given on the command line."""
+    return {f.field: f.to_field(getattr(args, f.dest)) for f in flags if getattr(args, f.dest, None) is not None}
+
+
+def flag_of(field: str) -> Flag | None:
+    """The flag that sets a field, e.g. 'network.faults.partitions[1]' -> --partition."""
+    return FLAG_OF_FIELD.get(field.split("[")[0])
+
+
+def describe(e: ScenarioError, args=None) -> str:
+    """The error, naming the flag that set the bad field when one did."""
+    f = flag_of(e.field)
+    given = f is not None and args is not None and getattr(args, f.dest, None) is not None
+    return f"{e} (set by --{f.name})" if given else str(e)
+
+
+def default_out_dir(name: str) -> Path:
+    """runs/<name>-<timestamp>/, numbered if that exists already."""
+    base = Path("runs") / f"{name}-{time.strftime('%Y%m%d-%H%M%S')}"
+    out, n = base, 1
+    while out.exists():
+        n += 1
+        out = base.with_name(f"{base.name}-{n}")
+    return out
+
+
+# ---------------------------------------------------------------- the terminal
+
+
+class Progress:
+    """A one-line progress bar on stderr; silent when disabled or stderr is not a TTY."""
+
+    def __init__(self, total: int, enabled: bool = True, label: str = ""):
+        self.total, self.label = max(total, 1), label
+        self.enabled = enabled and sys.stderr.isatty()
+        self.last = 0.0
+
+    def update(self, done: int, note: str = "") -> None:
+        if not self.enabled:
+            return
+        now = time.perf_counter()
+        if now - self.last < 0.1 and done < self.total:
+            return
+        self.last = now
+        frac = done / self.total
+        bar = "#" * int(30 * frac)
+        sys.stderr.write(f"\r{self.label} [{bar:<30}] {100 * frac:5.1f}% {done}/{self.total} {note}\033[K")
+        sys.stderr.flush()
+
+    def tick(self, record) -> None:
+        """Progress after a tick's record (the plant's Metrics)."""
+        self.update(record.tick + 1, f"e_T {record.e_T:.4f} e_F {record.e_F:.4f}")
+
+    def close(self) -> None:
+        if self.enabled:
+            sys.stderr.write("\n")
+            sys.stderr.flush()
+
+
+def summary_table(s: dict) -> str:
+    """A short human summary of a run's summary.json."""
+    def f(x, unit=""):
+        return "-" if x is None else f"{x:.4g}{unit}"
+    te, fe = s["tracking_error"], s["formation_error"]
+    lines = [
+        f"{s['scenario']}  ({s['runtime']}, {s['mode']}, {s['robots']} robots, seed {s['seed']})",
+        f"  ticks {s['ticks']}  simulated {f(s['duration_s'], ' s')}  wall {f(s['wall_time_s'], ' s')}"
+        f"  real-time factor {f(s['real_time_factor'], 'x')}",
+        f"  step time median {f(s['step_time_ms']['median'], ' ms')}  p95 {f(s['step_time_ms']['p95'], ' ms')}",
+        f"  {'':18}{'initial':>10}{'max':>10}{'mean 2nd half':>15}{'final':>10}",
+    ]
+    for label, e in (("tracking e_T [m]", te), ("formation e_F [m]", fe)):
+        lines.append(f"  {label:18}{f(e['initial']):>10}{f(e['max']):>10}{f(e['mean_last_half']):>15}{f(e['final']):>10}")
+    if "messages" in s:
+        m = s["messages"]
+        lines.append("  messages " + "  ".join(f"{k} {v}" for k, v in m.items() if isinstance(v, int)))
+    return "\n".join(lines)

@@ -1,0 +1,85 @@
+"""The command line's flag table: each flag sets its scenario field, in scenario units, and
+a bad value is reported under the field and the flag."""
+
+from __future__ import annotations
+
+import argparse
+
+import pytest
+
+import launch
+from broker_free_sim import scenario
+from broker_free_sim.faults import LinkParams, parse_faults
+from runtime import cli
+
+
+def parse(*argv):
+    p = argparse.ArgumentParser()
+    cli.add_scenario_flags(p)
+    return p.parse_args(argv)
+
+
+def test_fault_flags_set_their_fields_in_scenario_units():
+    args = parse("--delay", "2", "--jitter", "0.5", "--drop", "0.1", "--burst", "0.05", "0.5",
+                 "--partition", "0|1@1-2", "--partition", "1|2@3-4")
+    ov = cli.overrides(args)
+    assert ov == {"network.faults.delay": 0.002, "network.faults.jitter": 0.0005, "network.faults.drop": 0.1,
+                  "network.faults.burst": [0.05, 0.5], "network.faults.partitions": ["0|1@1-2", "1|2@3-4"]}
+    raw = {"network": {"mode": "sync", "faults": {"drop": 0.9, "partitions": ["0|2@0-1"]}}}
+    out = scenario.apply_overrides(raw, ov)
+    assert raw["network"]["faults"] == {"drop": 0.9, "partitions": ["0|2@0-1"]}  # not modified
+    cfg = parse_faults(out["network"]["faults"], None, 3)
+    assert cfg.default == LinkParams(0.002, 0.0005, "uniform", 0.1, (0.05, 0.5))
+    assert [str(p) for p in cfg.partitions] == ["0|1@1-2", "1|2@3-4"]  # the flags' list replaces the file's
+    assert out["network"]["mode"] == "sync" and cli.overrides(parse()) == {}
+
+
+def test_every_flag_sets_a_field_the_scenario_knows():
+    good = {"duration": "3", "seed": "4", "particles": "5", "generations": "6", "robots": "4",
+            "formation": "line", "graph": "ring", "mode": "async", "exchange-timeout": "2", "control-timeout": "3",
+            "delay": "1", "jitter": "1", "jitter-distribution": "normal", "drop": "0.2", "burst": ["0.1", "0.5"],
+            "partition": "0|1@0-1", "kill": "1@2", "restart": "1@3", "speed": "2", "compute-budget": "0.05"}
+    assert set(good) == {f.name for f in cli.FLAGS}
+    argv = [x for name, v in good.items() for x in [f"--{name}", *([v] if isinstance(v, str) else v)]]
+    sc = scenario.load(None, cli.overrides(parse(*argv)))
+    net = sc.network
+    assert (sc.duration, sc.seed, sc.swarm.particles, sc.swarm.generations, sc.robots) == (3.0, 4, 5, 6, 4)
+    assert (sc.formation_name, sc.graph_name, net.mode, net.exchange_timeout, net.control_timeout) == (
+        "line", "ring", "async", 2.0, 3.0)
+    assert net.faults.default == LinkParams(0.001, 0.001, "normal", 0.2, (0.1, 0.5))
+    assert (net.kill, net.restart, net.speed, net.compute_budget) == (((1, 2.0),), ((1, 3.0),), 2.0, 0.05)
+
+
+def test_a_new_robot_count_drops_the_per_robot_lists():
+    raw = {"robots": {"count": 3, "initial_poses": [[0, 0, 0]] * 3}, "formation": {"offsets": [[0, 0]] * 3},
+           "graph": {"kind": "explicit", "edges": [[0, 1]]}}
+    out = scenario.apply_overrides(raw, {"robots.count": 5})
+    assert out == {"robots": {"count": 5, "initial": "slots"}, "formation": {}, "graph": {"kind": "ring"}}
+    assert scenario.from_dict(out).robots == 5
+
+
+@pytest.mark.parametrize("argv, field, flag", [
+    (["--drop", "2"], "network.faults.drop", "--drop"),
+    (["--delay", "-1"], "network.faults.delay", "--delay"),
+    (["--burst", "0.5", "-0.5"], "network.faults.burst", "--burst"),
+    (["--partition", "0|1@0-1", "--partition", "0|9@1-2"], "network.faults.partitions[1]", "--partition"),
+    (["--robots", "0"], "robots.count", "--robots"),
+    (["--exchange-timeout", "0"], "network.exchange_timeout", "--exchange-timeout"),
+    (["--kill", "5@1"], "network.kill[0]", "--kill"),
+    (["--kill", "1"], "network.kill[0]", "--kill"),
+    (["--restart", "1@-2"], "network.restart[0]", "--restart"),
+    (["--restart", "1@x"], "network.restart[0]", "--restart"),
+])
+def test_a_bad_flag_exits_2_naming_its_field_and_the_flag(tmp_path, capsys, argv, field, flag):
+    assert launch.main(["--inprocess", *argv, "--out", str(tmp_path / "out")]) == 2
+    err = capsys.readouterr().err
+    assert f"scenario field '{field}'" in err and f"(set by {flag})" in err
+    assert not (tmp_path / "out").exists()
+
+
+def test_a_bad_field_in_the_file_names_no_flag(tmp_path, capsys):
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[network.faults]\ndrop = 3\n")
+    assert launch.main([str(bad), "--inprocess"]) == 2
+    err = capsys.readouterr().err
+    assert "'network.faults.drop'" in err and "set by" not in err
