@@ -107,7 +107,7 @@ class Agent:
         costs = np.empty(sw.generations)
         spreads = np.empty(sw.generations)
         r = np.empty((2,) + swarm.x.shape)
-        coef, last = self.coef, sw.generations
+        coef, last, every = self.coef, sw.generations, sw.exchange_every
         for g in range(1, last + 1):
             coef[1] = self.inertia[g - 1]
             self.rng.random(out=r)  # r1, r2 per particle and dimension (eq. 3)
@@ -117,6 +117,8 @@ class Agent:
                 g < last)
             costs[g - 1] = cost
             final = g == last or (stop is not None and stop())
+            if not final and g % every:
+                continue  # no exchange this generation: go on against the bests held
             self.compute_s += time.perf_counter() - t0
             received = yield self._best(g, pose, swarm.gbest, cost, final)
             t0 = time.perf_counter()
@@ -129,7 +131,15 @@ class Agent:
         h = self.plan.shape[0] // 2
         self.compute_s += time.perf_counter() - t0
         return Control(self.robot, tick, float(self.plan[0]), float(self.plan[h]), self.plan,
-                       swarm.gbest_cost)
+                       swarm.gbest_cost, self.predictions())
+
+    def predictions(self) -> np.ndarray:
+        """The neighbours' predicted positions (n, N, 2) the last generation was evaluated
+        against; NaN for a neighbour no longer predicted (its plan aged out)."""
+        states = cpso.neighbour_states(self.nb_poses, self.nb_plans, self.nb_shifts, self.scenario.mpc.prediction_dt,
+                                       self.scenario.mpc.horizon)[:, :, :2]
+        states[self.nb_shifts < 0] = np.nan
+        return states
 
     def _best(self, generation, pose, plan, cost, final=False) -> Best:
         self.seq += 1

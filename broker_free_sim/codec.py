@@ -137,17 +137,22 @@ class Decoder:
     """
 
     def __init__(self, run_id: str, robots: int, plan_len: int, generations: int, particles: int,
-                 v_max: float, omega_max: float):
+                 v_max: float, omega_max: float, neighbours=None):
+        """neighbours: each robot's neighbour ids (default: every other robot)."""
         if not (isinstance(run_id, str) and robots >= 1 and plan_len >= 2 and plan_len % 2 == 0
                 and generations >= 1 and particles >= 1 and v_max > 0 and omega_max > 0):
             raise ValueError("Decoder limits: a str run id; robots, generations, particles >= 1; an even "
                              f"plan_len >= 2; positive bounds; got {run_id!r}, {robots}, {plan_len}, "
                              f"{generations}, {particles}, {v_max}, {omega_max}")
+        if neighbours is None:
+            neighbours = tuple(tuple(i for i in range(robots) if i != j) for j in range(robots))
+        self.neighbour_counts = [len(n) for n in neighbours]
         self.run_id = run_id
         self.robots, self.plan_len, self.generations, self.particles = int(robots), int(plan_len), \
             int(generations), int(particles)
         self.v_max, self.omega_max = float(v_max), float(omega_max)
-        self.limits = {"robots": self.robots, "plan_len": self.plan_len, "generations": self.generations,
+        self.limits = {"robots": self.robots, "plan_len": self.plan_len, "horizon": self.plan_len // 2 + 1,
+                       "links": sum(self.neighbour_counts), "generations": self.generations,
                        "particles": self.particles, "v_max": self.v_max, "omega_max": self.omega_max}
         self._fields = {kind: tuple((name, self._checker(name, s)) for name, s in _FIELDS[cls])
                         for kind, cls in KINDS.items()}
@@ -159,7 +164,7 @@ class Decoder:
     def for_scenario(cls, scenario, run_id: str) -> "Decoder":
         mpc, sw = scenario.mpc, scenario.swarm
         return cls(run_id, scenario.robots, 2 * (mpc.horizon - 1), sw.generations, sw.particles,
-                   mpc.v_max, mpc.omega_max)
+                   mpc.v_max, mpc.omega_max, scenario.neighbours)
 
     def decode(self, data, key: str | None = None):
         """The message in `data`, or DecodeError saying what is wrong with it. With `key`
@@ -277,9 +282,9 @@ class Decoder:
                 shape = tuple(self._dim(d, done) for d in dims)
                 a = _array(x, name, _F8 if is_float else _I8, shape)
                 if is_float:
-                    if not np.isfinite(a).all():
+                    if not (np.isfinite(a) | (np.isnan(a) if s.nan else False)).all():
                         raise DecodeError(f"{name}: non-finite value")
-                    if s.nonneg and a.size and a.min() < 0:
+                    if s.nonneg and a.size and np.nanmin(a, initial=0.0) < 0:
                         raise DecodeError(f"{name}: a negative value")
                 else:
                     if a.size and a.min() < s.lo:
@@ -305,6 +310,8 @@ class Decoder:
             return (None, self.limits[d[2:]])
         if d.startswith("="):
             return len(done[d[1:]])
+        if d == "neighbours_of_robot":
+            return self.neighbour_counts[done["robot"]]
         return self.limits[d]
 
 

@@ -15,7 +15,7 @@ from numba import njit
 
 import math
 
-from broker_free_sim.model import advance, wrap_angle
+from broker_free_sim.model import advance, rollout_swarm_into, wrap_angle
 
 
 @njit(cache=True, inline="always")
@@ -92,3 +92,33 @@ def swarm_cost(pose, plans, dt, ref, offset, weights_p, weights_q, nb_states, nb
     swarm_cost_into(np.asarray(pose, float), plans_t, dt, ref,
                     np.asarray(offset, float), a, b, c, out)
     return out
+
+
+def robot_costs(poses, plans, ref, offsets, neighbours, weights_p, weights_q, dt) -> tuple[np.ndarray, np.ndarray]:
+    """Each robot's J_j (M,) when every robot follows its plan (M, D) from its pose (M, 3),
+    against its neighbours' actual plans; and the predicted states (M, N, 3) of all."""
+    m, d = len(plans), np.shape(plans)[1]
+    nb_ptr = np.zeros(m + 1, np.int64)
+    nb_ptr[1:] = np.cumsum([len(nb) for nb in neighbours])
+    nb_index = np.array([i for nb in neighbours for i in nb], np.int64)
+    states = np.empty((m, d // 2 + 1, 3))
+    costs = np.empty(m)
+    _robot_costs(np.asarray(poses, float), np.ascontiguousarray(plans, float), dt, np.asarray(ref, float),
+                 np.array(offsets, float), nb_index, nb_ptr, np.asarray(weights_p, float),
+                 np.asarray(weights_q, float), states, costs)
+    return costs, states
+
+
+@njit(cache=True)
+def _robot_costs(poses, plans, dt, ref, offsets, nb_index, nb_ptr, weights_p, weights_q, states, costs):
+    m, d = plans.shape
+    buf = np.empty((d // 2 + 1, 3, 1))
+    for j in range(m):
+        rollout_swarm_into(poses[j], plans[j].copy().reshape(d, 1), dt, buf)
+        states[j] = buf[:, :, 0]
+    out = np.empty(1)
+    for j in range(m):
+        nb = nb_index[nb_ptr[j]:nb_ptr[j + 1]]
+        a, b, c = coupling(ref, weights_p, weights_q, states[nb], offsets[nb], np.ones(len(nb), np.bool_))
+        swarm_cost_into(poses[j], plans[j].copy().reshape(d, 1), dt, ref, offsets[j], a, b, c, out)
+        costs[j] = out[0]

@@ -17,9 +17,11 @@ SCHEMA_VERSION = 2  # 2: wire keys are the field names; no header sender, genera
 
 
 # ---------------------------------------------------------------- field specs
-# Shape dimensions: an int; a limit of the run ("robots", "plan_len"); "<=limit" (any
-# length up to it); "=field" (the length of an earlier field); None (any length, capped).
-# Limits come from the scenario: robots, plan_len, generations, particles, v_max, omega_max.
+# Shape dimensions: an int; a limit of the run ("robots", "plan_len", "horizon", "links");
+# "<=limit" (any length up to it); "=field" (the length of an earlier field); "neighbours_of_robot"
+# (how many neighbours the message's robot has); None (any length, capped). Limits come
+# from the scenario: robots, plan_len, horizon (N), links (directed neighbour links),
+# generations, particles, v_max, omega_max.
 
 
 @dataclass(frozen=True)
@@ -47,10 +49,11 @@ class Flag:
 
 @dataclass(frozen=True)
 class Floats:
-    """A float64 array of `shape`, finite; non-negative if `nonneg`."""
+    """A float64 array of `shape`, finite (NaN allowed, for "none", if `nan`); non-negative if `nonneg`."""
 
     shape: tuple
     nonneg: bool = False
+    nan: bool = False
 
 
 @dataclass(frozen=True)
@@ -128,7 +131,10 @@ class Best:
 
 @dataclass(frozen=True, slots=True)
 class Control:
-    """Agent j -> plant: the first input of the best plan, and the whole plan."""
+    """Agent j -> plant: the first input of the best plan, the whole plan, and the
+    predicted positions of each neighbour (in the order of its neighbours) that the plan
+    was optimised against in the last generation (NaN rows: a neighbour it no longer
+    predicts). The plant compares those with the neighbours' own plans."""
 
     robot: int = spec(ROBOT)
     tick: int = spec(COUNT)
@@ -136,6 +142,7 @@ class Control:
     omega: float = spec(Real(bound="omega_max"))
     plan: np.ndarray = spec(Plan())
     cost: float = spec(Real(nonneg=True))
+    predictions: np.ndarray = spec(Floats(("neighbours_of_robot", "horizon", 2), nan=True))
 
     def key(self) -> str:
         return f"control/{self.robot}"
@@ -175,12 +182,22 @@ class Telemetry:
 @dataclass(frozen=True, slots=True)
 class Metrics:
     """Plant, per tick k: the record of the tick. The errors and poses at k, the inputs
-    applied over [k, k+1), and which of them were the plant's fallback."""
+    applied over [k, k+1), and which of them were the plant's fallback.
+
+    closed_loop_cost: sum over robots of J_j (eq. 8) of the plan each follows from tick k
+    (its control's, or the fallback's), against its neighbours' plans of the same tick:
+    what the team achieved. prediction_error, per directed link i -> j (j's neighbours in
+    order, j in order): the mean distance over the horizon between the positions of i
+    that j's plan was optimised against and those of i's own plan; NaN where j sent no
+    control or no longer predicted i. Both are the same in either runtime.
+    """
 
     tick: int = spec(COUNT)
     t: float = spec(Real(nonneg=True))
     e_T: float = spec(Real(nonneg=True))
     e_F: float = spec(Real(nonneg=True))
+    closed_loop_cost: float = spec(Real(nonneg=True))
+    prediction_error: np.ndarray = spec(Floats(("links",), nonneg=True, nan=True))
     slot_error: np.ndarray = spec(Floats(("robots",), nonneg=True))  # distance of each robot from its slot
     reference: np.ndarray = spec(Pose())  # X_r at t
     poses: np.ndarray = spec(Floats(("robots", 3)))

@@ -10,6 +10,7 @@ from typing import Mapping
 
 import numpy as np
 
+from broker_free_sim.cost import robot_costs
 from broker_free_sim.messages import Control, Metrics, State
 from broker_free_sim.metrics import formation_metrics
 from broker_free_sim.model import step as model_step
@@ -24,6 +25,11 @@ class Plant:
         m = scenario.robots
         self.last_plan: list[tuple[int, np.ndarray] | None] = [None] * m  # (tick, plan) per robot
         self.fallback_ticks = np.zeros(m, np.int64)
+        mpc = scenario.mpc
+        self.plan_len = 2 * (mpc.horizon - 1)
+        self.horizon_times = np.arange(mpc.horizon) * mpc.prediction_dt
+        self.weights = (np.asarray(mpc.P, float), np.asarray(mpc.Q, float))
+        self.links = [(i, j) for j, nb in enumerate(scenario.neighbours) for i in nb]  # i -> j, Metrics' order
 
     @property
     def t(self) -> float:
@@ -36,15 +42,21 @@ class Plant:
     def states(self) -> list[State]:
         return [State(j, self.tick, self.t, self.poses[j].copy()) for j in range(self.scenario.robots)]
 
+    def fallback_plan(self, robot: int) -> np.ndarray:
+        """What the robot does without a new control: the rest of its last plan, then standstill."""
+        plan = np.zeros(self.plan_len)
+        held = self.last_plan[robot]
+        if held is not None:
+            k0, last = held
+            h, i = self.plan_len // 2, self.tick - k0
+            if i < h:
+                plan[:h - i], plan[h:2 * h - i] = last[i:h], last[h + i:]
+        return plan
+
     def fallback_input(self, robot: int) -> tuple[float, float]:
         """The next input of the robot's last plan, or standstill once it is used up."""
-        held = self.last_plan[robot]
-        if held is None:
-            return 0.0, 0.0
-        k0, plan = held
-        h = plan.shape[0] // 2
-        i = self.tick - k0
-        return (float(plan[i]), float(plan[h + i])) if i < h else (0.0, 0.0)
+        plan = self.fallback_plan(robot)
+        return float(plan[0]), float(plan[self.plan_len // 2])
 
     def advance(self, controls: Mapping[int, Control]) -> Metrics:
         """Apply tick k's controls (a missing or stale one gets the fallback) and step to k + 1.
@@ -56,18 +68,32 @@ class Plant:
         ref = sc.reference.poses(self.t)
         e_t, e_f, slots = formation_metrics(self.poses, sc.offsets, ref, sc.neighbours)
         poses = self.poses.copy()
-        inputs = np.zeros((m, 2))
-        fell_back = np.zeros(m, np.int64)
+        fresh = {j: c for j, c in controls.items() if c.tick == self.tick}
+        plans = np.array([fresh[j].plan if j in fresh else self.fallback_plan(j) for j in range(m)])
+        closed_loop_cost, prediction_error = self.evaluate(poses, plans, fresh)
+        h = self.plan_len // 2
+        inputs = plans[:, [0, h]]
+        fell_back = np.array([j not in fresh for j in range(m)], np.int64)
         for j in range(m):
-            c = controls.get(j)
-            if c is not None and c.tick == self.tick:
-                inputs[j] = (c.v, c.omega)
-                self.last_plan[j] = (self.tick, c.plan)
-            else:
-                inputs[j] = self.fallback_input(j)
-                fell_back[j] = 1
+            if j in fresh:
+                self.last_plan[j] = (self.tick, fresh[j].plan)
             self.poses[j] = model_step(self.poses[j], inputs[j, 0], inputs[j, 1], sc.dt)
-        record = Metrics(self.tick, self.t, e_t, e_f, slots, ref, poses, inputs, fell_back)
+        record = Metrics(self.tick, self.t, e_t, e_f, closed_loop_cost, prediction_error, slots, ref, poses,
+                         inputs, fell_back)
         self.fallback_ticks += fell_back
         self.tick += 1
         return record
+
+    def evaluate(self, poses, plans, fresh) -> tuple[float, np.ndarray]:
+        """The tick's closed-loop cost and per-link prediction errors (see Metrics)."""
+        sc = self.scenario
+        ref = sc.reference.poses(self.t + self.horizon_times)
+        costs, states = robot_costs(poses, plans, ref, sc.offsets, sc.neighbours, *self.weights,
+                                    sc.mpc.prediction_dt)
+        errors = np.full(len(self.links), np.nan)
+        for n, (i, j) in enumerate(self.links):
+            c = fresh.get(j)
+            if c is not None:
+                predicted = c.predictions[sc.neighbours[j].index(i)]
+                errors[n] = np.hypot(*(predicted - states[i, :, :2]).T).mean()  # NaN if j no longer predicts i
+        return float(costs.sum()), errors

@@ -23,8 +23,9 @@ class RunLog:
     def __init__(self, scenario: Scenario, stream_to: Path | None = None):
         self.scenario = scenario
         self.rows: list[list[float]] = []
+        self.link_errors: list[np.ndarray] = []  # per tick: prediction_error of each link, Metrics' order
         m = scenario.robots
-        self.header = ["tick", "t", "e_T", "e_F"] + [
+        self.header = list(TICK_COLUMNS) + [
             f"{name}_{j}" for j in range(m) for name in ("x", "y", "theta", "v", "omega")]
         self._stream = self._writer = None
         self._flushed = 0.0
@@ -37,8 +38,10 @@ class RunLog:
     def add(self, metrics: Metrics) -> None:
         """The row of one tick's record (the plant's Metrics)."""
         per_robot = np.column_stack([metrics.poses, metrics.inputs]).ravel().tolist()
-        row = [metrics.tick, metrics.t, metrics.e_T, metrics.e_F] + per_robot
+        row = [metrics.tick, metrics.t, metrics.e_T, metrics.e_F, metrics.closed_loop_cost,
+               _nanmean(metrics.prediction_error)] + per_robot
         self.rows.append(row)
+        self.link_errors.append(metrics.prediction_error)
         if self._writer is not None:
             self._writer.writerow(_csv_row(row))
             if time.monotonic() - self._flushed > 1.0:
@@ -55,7 +58,7 @@ class RunLog:
 
     def column(self, name: str) -> np.ndarray:
         i = self.header.index(name)
-        return np.array([r[i] for r in self.rows], dtype=float)
+        return np.array([np.nan if r[i] is None else r[i] for r in self.rows], dtype=float)
 
     def write_csv(self, path: Path) -> None:
         with open(path, "w", newline="") as f:
@@ -64,16 +67,34 @@ class RunLog:
             for r in self.rows:
                 w.writerow(_csv_row(r))
 
-    def error_stats(self, name: str) -> dict:
+    def stats(self, name: str) -> dict:
+        """{initial, max, mean_last_half, final} of a column over the ticks that have it
+        (None where none has: prediction_error is NaN where nothing was predicted)."""
         x = self.column(name)
+        x = x[~np.isnan(x)] if len(self.rows) else x
         if x.size == 0:
             return {"initial": None, "max": None, "mean_last_half": None, "final": None}
         return {"initial": float(x[0]), "max": float(x.max()),
                 "mean_last_half": float(x[len(x) // 2:].mean()), "final": float(x[-1])}
 
+    def link_prediction_errors(self) -> dict:
+        """Per link "i->j": the mean over the ticks of its prediction error, in metres."""
+        links = [(i, j) for j, nb in enumerate(self.scenario.neighbours) for i in nb]
+        errors = np.array(self.link_errors).reshape(-1, len(links))
+        return {f"{i}->{j}": _nanmean(errors[:, n]) for n, (i, j) in sorted(enumerate(links), key=lambda e: e[1])}
+
+
+TICK_COLUMNS = ("tick", "t", "e_T", "e_F", "closed_loop_cost", "prediction_error")
+
+
+def _nanmean(x) -> float | None:
+    x = np.asarray(x, float)
+    x = x[~np.isnan(x)]
+    return float(x.mean()) if x.size else None
+
 
 def _csv_row(r) -> list:
-    return [r[0]] + [repr(float(x)) for x in r[1:]]  # repr: an exact round trip
+    return [r[0]] + ["nan" if x is None else repr(float(x)) for x in r[1:]]  # repr: an exact round trip
 
 
 def percentiles_ms(seconds) -> dict:
@@ -94,7 +115,10 @@ def summary(log: RunLog, runtime: str, wall_time_s: float, step_times_s, **extra
         "wall_time_s": wall_time_s,
         "real_time_factor": simulated / wall_time_s if wall_time_s > 0 else None,
         "step_time_ms": percentiles_ms(step_times_s),
-        "tracking_error": log.error_stats("e_T"), "formation_error": log.error_stats("e_F"),
+        "exchange_every": sc.swarm.exchange_every,
+        "tracking_error": log.stats("e_T"), "formation_error": log.stats("e_F"),
+        "closed_loop_cost": log.stats("closed_loop_cost"),
+        "prediction_error": {**log.stats("prediction_error"), "links": log.link_prediction_errors()},
     }
     if not sc.network.faults.is_null:
         out["faults"] = sc.network.faults.to_dict()

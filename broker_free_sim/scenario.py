@@ -33,6 +33,7 @@ class Swarm:
     c1: float = 2.0
     c2: float = 2.0
     velocity_limit: float = 0.2  # fraction of each dimension's range
+    exchange_every: int = 1  # K: bests exchanged at generation 0 and every K-th generation (1: the paper)
 
 
 @dataclass(frozen=True)
@@ -281,6 +282,7 @@ def _swarm(t: Table) -> Swarm:
         inertia_start=inertia[0], inertia_end=inertia[1],
         c1=t.number("c1", d.c1, lo=0.0), c2=t.number("c2", d.c2, lo=0.0),
         velocity_limit=t.number("velocity_limit", d.velocity_limit, lo=0.0, hi=1.0, lo_open=True),
+        exchange_every=t.number("exchange_every", d.exchange_every, lo=1, hi=100_000, integer=True),
     )
     t.close()
     return swarm

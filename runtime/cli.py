@@ -49,6 +49,9 @@ FLAGS = (
     Flag("seed", "seed", "run seed (every random draw derives from it)", int),
     Flag("particles", "swarm.particles", "particles per swarm", int, "N"),
     Flag("generations", "swarm.generations", "PSO generations per control step", int, "N"),
+    Flag("exchange-every", "swarm.exchange_every", "exchange the bests at generation 0 and every K-th "
+         "generation; in between each swarm evaluates against the bests it holds (default 1: the paper)",
+         int, "K"),
     Flag("robots", "robots.count", "number of robots; they start on their formation slots (named pattern)",
          int, "N"),
     Flag("formation", "formation.pattern", "named formation pattern", str, choices=PATTERNS),

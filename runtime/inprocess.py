@@ -33,7 +33,8 @@ class InProcessRun:
         self.log = RunLog(scenario, stream_to)
         self.step_times: list[float] = []
         self.sync = net.mode == "sync"
-        self.clock = 0  # generations run so far: the in-process unit of time
+        self.clock = 0  # generations run so far, plus one per tick (its warm start): the in-process unit of time
+        self.generation = 0  # of the last round
         self.inbox = [Inbox(j, a.neighbours, link_model(net.faults, scenario.seed),
                             lambda d: lag_generations(d, net.generation_time)) for j, a in enumerate(self.agents)]
         self.states: dict = {}
@@ -66,7 +67,9 @@ class InProcessRun:
         """One round: publish every best, then give each agent what its inbox holds for it."""
         for best in bests.values():
             self.bus.publish(best)
-        self.clock += 1
+        generation = next(iter(bests.values())).generation  # the same for every agent: they run in lockstep
+        self.clock += 1 if generation == 0 else generation - self.generation  # generations since the last round
+        self.generation = generation
         received = {}
         for j, best in bests.items():
             inbox = self.inbox[j]

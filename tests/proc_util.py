@@ -51,3 +51,9 @@ def kill_all(pids) -> None:
                 os.kill(pid, signal.SIGKILL)
             except ProcessLookupError:
                 pass
+
+
+def metrics(out_dir: Path) -> dict:
+    """A run's metrics.csv as one float array per column name."""
+    from viz.plots import load_metrics
+    return load_metrics(Path(out_dir) / "metrics.csv")

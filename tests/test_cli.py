@@ -35,7 +35,7 @@ def test_fault_flags_set_their_fields_in_scenario_units():
 
 
 def test_every_flag_sets_a_field_the_scenario_knows():
-    good = {"duration": "3", "seed": "4", "particles": "5", "generations": "6", "robots": "4",
+    good = {"duration": "3", "seed": "4", "particles": "5", "generations": "6", "exchange-every": "3", "robots": "4",
             "formation": "line", "graph": "ring", "mode": "async", "exchange-timeout": "2", "control-timeout": "3",
             "delay": "1", "jitter": "1", "jitter-distribution": "normal", "drop": "0.2", "burst": ["0.1", "0.5"],
             "partition": "0|1@0-1", "kill": "1@2", "restart": "1@3", "speed": "2", "compute-budget": "0.05"}
@@ -43,7 +43,8 @@ def test_every_flag_sets_a_field_the_scenario_knows():
     argv = [x for name, v in good.items() for x in [f"--{name}", *([v] if isinstance(v, str) else v)]]
     sc = scenario.load(None, cli.overrides(parse(*argv)))
     net = sc.network
-    assert (sc.duration, sc.seed, sc.swarm.particles, sc.swarm.generations, sc.robots) == (3.0, 4, 5, 6, 4)
+    assert (sc.duration, sc.seed, sc.swarm.particles, sc.swarm.generations, sc.swarm.exchange_every,
+            sc.robots) == (3.0, 4, 5, 6, 3, 4)
     assert (sc.formation_name, sc.graph_name, net.mode, net.exchange_timeout, net.control_timeout) == (
         "line", "ring", "async", 2.0, 3.0)
     assert net.faults.default == LinkParams(0.001, 0.001, "normal", 0.2, (0.1, 0.5))

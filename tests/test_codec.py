@@ -49,16 +49,24 @@ def messages() -> dict[str, object]:
         "best_gen0_nan_cost": Best(1, 3, 0, np.array([0.0, 0.1, -0.2]), a_plan(), math.nan, False, 11),
         "best_last": Best(0, 3, GENERATIONS, np.array([0.0, 0.1, -0.2]), a_plan(), 0.0123, True, 2**40),
         "best_negative_zero_cost": Best(2, 0, 5, np.zeros(3), np.zeros(PLAN_LEN), -0.0),
-        "control": Control(2, 9, V_MAX, -OMEGA_MAX, a_plan(), 3.25),
+        "control": Control(2, 9, V_MAX, -OMEGA_MAX, a_plan(), 3.25, predictions()),
         "telemetry": Telemetry(1, 4, np.array([3.0, 2.0, 1.5]), np.array([0.5, 0.25, -0.0]), 0.0125, 0.003,
                                sent=21, rejected=2, neighbours=i8(0, 2), received=i8(20, 19), dropped=i8(0, 1),
                                late=i8(1, 0), missed=i8(0, 1), age=i8(0, -1),
                                endpoints=np.array([[0.1, 0.2], [-0.0, 5.0], [1e300, -1e-300]])),
         "telemetry_empty": Telemetry(0, 0, np.zeros(0), np.zeros(0), 0.0, 0.0),
-        "metrics": Metrics(12, 1.2, 0.007, 0.016, np.array([0.01, 0.0, 0.02]), np.array([1.0, 2.0, -0.5]),
+        "metrics": Metrics(12, 1.2, 0.007, 0.016, 0.25, np.array([0.0, 1e-3, math.nan, 2.0, -0.0, 5e-5]),
+                           np.array([0.01, 0.0, 0.02]), np.array([1.0, 2.0, -0.5]),
                            np.arange(9.0).reshape(3, 3), np.array([[V_MAX, 0.5], [0.0, -OMEGA_MAX], [-0.0, 1e-3]]),
                            i8(0, 1, 0)),
     }
+
+
+def predictions() -> np.ndarray:
+    """Robot 2's predictions of its two neighbours over the horizon; the second no longer predicted."""
+    p = np.random.default_rng(2).normal(size=(2, PLAN_LEN // 2 + 1, 2))
+    p[1] = math.nan
+    return p
 
 
 def bits(x):
@@ -296,6 +304,14 @@ MALFORMED = {
     "telemetry_too_many_endpoints": (mutated("telemetry_empty", endpoints=array("<f8", [101, 2], bytes(1616))),
                                      "endpoints: shape"),
     "telemetry_sent_negative": (mutated("telemetry", sent=-1), "sent"),
+    "predictions_not_per_neighbour": (mutated("control", predictions=array("<f8", [3, 10, 2], bytes(480))), "shape"),
+    "predictions_not_the_horizon": (mutated("control", predictions=array("<f8", [2, 9, 2], bytes(288))), "shape"),
+    "predictions_inf": (mutated("control", predictions=array("<f8", [2, 10, 2], f8(math.inf, *[0.0] * 39))),
+                        "non-finite"),
+    "closed_loop_cost_negative": (mutated("metrics", closed_loop_cost=-0.1), "closed_loop_cost"),
+    "prediction_error_not_per_link": (mutated("metrics", prediction_error=array("<f8", [3], bytes(24))), "shape"),
+    "prediction_error_negative": (mutated("metrics", prediction_error=array("<f8", [6], f8(0, 0, -1e-3, 0, 0, 0))),
+                                  "negative"),
     "oversize": (mutated("best_last", pose=array("<f8", [3], bytes(MAX_MESSAGE_BYTES))), "exceeds"),
     "ext_type": (mutated("best_last", cost=msgpack.ExtType(5, b"x")), "max_ext_len"),
     "empty_ext_type": (mutated("best_last", cost=msgpack.ExtType(5, b"")), "msgpack ext type 5 not allowed"),

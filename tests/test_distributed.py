@@ -12,7 +12,7 @@ import time
 
 import pytest
 
-from tests.proc_util import ROOT, kill_all, launch, pid_alive, read_pids, wait_for
+from tests.proc_util import ROOT, kill_all, launch, metrics, pid_alive, read_pids, wait_for
 
 SMALL = ["--particles", "30", "--generations", "20"]
 EXACT = ["--exchange-timeout", "30"]  # bit-for-bit runs: a stall on a loaded machine must not become a miss
@@ -263,10 +263,10 @@ def test_an_alive_but_silent_agent_gets_the_fallback_and_its_particles_are_misse
     summary = json.loads((out / "summary.json").read_text())
     assert summary["ticks"] == ticks and summary["fallback_ticks"] == ticks  # robot 1's, every tick
     assert summary["step_time_ms"]["median"] >= 1e3 * control_timeout
-    rows = np.loadtxt(out / "metrics.csv", delimiter=",", skiprows=1)
-    pose_1 = rows[:, 4 + 5:4 + 8]
-    assert (pose_1 == pose_1[0]).all() and (rows[:, 4 + 8:4 + 10] == 0).all()  # robot 1 stood still
-    assert not (rows[1:, 4:7] == rows[0, 4:7]).all()  # robot 0 moved
+    cols = metrics(out)
+    for name in ("x_1", "y_1", "theta_1", "v_1", "omega_1"):  # robot 1 stood still
+        assert (cols[name] == cols[name][0]).all() and (name[0] not in "vo" or cols[name][0] == 0), name
+    assert (cols["x_0"] != cols["x_0"][0]).any()  # robot 0 moved
     for link in ("1->0", "1->2"):
         assert summary["messages"]["links"][link]["received"] == 0
         assert summary["messages"]["links"][link]["missed"] == ticks * gens

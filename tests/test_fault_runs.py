@@ -18,6 +18,7 @@ import pytest
 from broker_free_sim import scenario
 from broker_free_sim.faults import FaultModel
 from broker_free_sim.metrics import formation_error
+from tests.proc_util import metrics
 from tests.test_distributed import EXACT, SMALL, inprocess, run_to_end, running
 
 
@@ -110,15 +111,10 @@ def test_total_loss_is_uncoordinated_tracking_as_in_process(tmp_path):
 
 def survivors_error(out, sc, alive):
     """Per-tick formation error over the edges between the given robots only."""
-    d = np.loadtxt(out / "metrics.csv", delimiter=",", skiprows=1)
-    m = sc.robots
+    cols = metrics(out)
     edges = [(i, j) for i in alive for j in sc.neighbours[i] if i < j and j in alive]
-    t = d[:, 1]
-    out_err = []
-    for row, tt in zip(d, t):
-        poses = row[4:].reshape(m, 5)[:, :3]
-        out_err.append(formation_error(poses, sc.offsets, sc.reference.poses(tt), edges))
-    return np.array(out_err)
+    poses = np.stack([np.column_stack([cols[f"{c}_{j}"] for c in ("x", "y", "theta")]) for j in range(sc.robots)], 1)
+    return np.array([formation_error(p, sc.offsets, sc.reference.poses(t), edges) for p, t in zip(poses, cols["t"])])
 
 
 def test_killed_agent_is_survived_and_reported(tmp_path):
@@ -154,8 +150,8 @@ def test_killed_and_restarted_agent_rejoins_and_the_formation_recovers(tmp_path)
     joined = next(e["t"] for e in s["agent_events"] if e["event"] == "joined")
     assert 3.0 <= joined < 13.0  # the agent came back while the run went on
     inprocess(tmp_path, "same_outage", *args, "--restart", f"1@{joined:g}")
-    end = np.loadtxt(tmp_path / "kr" / "metrics.csv", delimiter=",", skiprows=1, usecols=3)[-10:].mean()
-    baseline = np.loadtxt(tmp_path / "same_outage" / "metrics.csv", delimiter=",", skiprows=1, usecols=3)[-10:].mean()
+    end = metrics(tmp_path / "kr")["e_F"][-10:].mean()
+    baseline = metrics(tmp_path / "same_outage")["e_F"][-10:].mean()
     assert end < 2 * baseline + 1e-4
     assert s["fallback_ticks"] >= 10  # robot 1 was out for at least the second between kill and restart
 

@@ -35,8 +35,9 @@ def short_scenario():
 def record(sc, k: int, poses, e_t: float = 0.0, e_f: float = 0.0) -> Metrics:
     """A plant record of tick k with the given poses (inputs zero, no fallback)."""
     m = sc.robots
-    return Metrics(k, k * sc.dt, e_t, e_f, np.zeros(m), np.zeros(3), np.asarray(poses, float), np.zeros((m, 2)),
-                   np.zeros(m, np.int64))
+    links = sum(len(nb) for nb in sc.neighbours)
+    return Metrics(k, k * sc.dt, e_t, e_f, 0.0, np.zeros(links), np.zeros(m), np.zeros(3), np.asarray(poses, float),
+                   np.zeros((m, 2)), np.zeros(m, np.int64))
 
 
 @pytest.fixture(scope="module")
@@ -156,10 +157,10 @@ def test_plan_waits_for_its_pose_when_the_control_comes_first(tmp_path):
     rec = Recorder(sc, tmp_path / "order.rrd", "order")
     plan = np.concatenate([np.full(9, 1.0), np.zeros(9)])  # 1 m/s straight ahead
     pose = np.array([2.0, 3.0, 0.0])
-    rec.log_message(Control(0, 4, 1.0, 0.0, plan, 0.5))
+    rec.log_message(Control(0, 4, 1.0, 0.0, plan, 0.5, np.zeros((2, 10, 2))))
     rec.log_message(State(0, 4, 0.4, pose))
     rec.log_message(State(1, 5, 0.5, pose))
-    rec.log_message(Control(1, 4, 1.0, 0.0, plan, 0.5))  # older than the pose held: no plan to draw
+    rec.log_message(Control(1, 4, 1.0, 0.0, plan, 0.5, np.zeros((2, 10, 2))))  # older than the pose held: no plan to draw
     rec.close()
     series = temporal(tmp_path / "order.rrd")
     (strip,) = value_at(series["/world/plans/0"], 4, "LineStrips2D:strips")

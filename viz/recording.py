@@ -82,6 +82,8 @@ def blueprint(m: int) -> rrb.Blueprint:
             ),
             rrb.Vertical(
                 rrb.Tabs(series("errors", ["metrics/e_T", "metrics/e_F"]),
+                         series("closed-loop cost", ["metrics/closed_loop_cost"]),
+                         series("prediction error", ["metrics/prediction_error"]),
                          series("slot errors", "metrics/slot_error/**"), name="metrics"),
                 rrb.Tabs(*(series(name, groups[name]) for name in ("cost", "spread", "swarm best cost",
                                                                     "swarm spread")), name="cost / spread"),
@@ -153,7 +155,8 @@ class Recorder:
         self.trail = np.empty((max(2 * self.trail_len, 1), m, 2))
         self.trail_n = 0
         self.fallback = np.zeros(m, bool)
-        self.metric_paths = ["metrics/e_T", "metrics/e_F"] + [f"metrics/slot_error/{j}" for j in range(m)]
+        self.metric_paths = ["metrics/e_T", "metrics/e_F", "metrics/closed_loop_cost", "metrics/prediction_error"] + [
+            f"metrics/slot_error/{j}" for j in range(m)]
         # Rows kept until the next flush, one list per source: (tick, ...) tuples.
         self.world_rows: list[tuple] = []
         self.cost_rows: list[list[tuple]] = [[] for _ in range(m)]
@@ -250,7 +253,9 @@ class Recorder:
         xy = p[:, :2].copy()
         heading = self.arrow_length * np.column_stack([np.cos(p[:, 2]), np.sin(p[:, 2])])
         trail = self._push_trail(xy)
-        self.world_rows.append((k, [mt.e_T, mt.e_F, *np.asarray(mt.slot_error, float)], xy, heading,
+        errors = mt.prediction_error[~np.isnan(mt.prediction_error)]  # links with a prediction
+        team = [mt.closed_loop_cost, errors.mean() if errors.size else np.nan]
+        self.world_rows.append((k, [mt.e_T, mt.e_F, *team, *np.asarray(mt.slot_error, float)], xy, heading,
                                 np.asarray(mt.reference, float)[:2], trail))
         self._see(k)
         if k + 1 >= self.next_flush:  # the metrics close a tick: ticks < k + 1 are complete
@@ -285,6 +290,9 @@ class Recorder:
                 rec.log(path, rr.SeriesLines(colors=c, names=series_name(path)), static=True)
         rec.log("metrics/e_T", rr.SeriesLines(colors=[[31, 119, 180]], names="e_T"), static=True)
         rec.log("metrics/e_F", rr.SeriesLines(colors=[[214, 39, 40]], names="e_F"), static=True)
+        rec.log("metrics/closed_loop_cost", rr.SeriesLines(colors=[[44, 160, 44]], names="closed-loop cost"), static=True)
+        rec.log("metrics/prediction_error", rr.SeriesLines(colors=[[148, 103, 189]], names="prediction error [m]"),
+                static=True)
 
     def _index(self, ticks) -> list[rr.TimeColumn]:
         """The tick and sim_time columns of rows at these ticks; shared by the series of one flush."""

@@ -1,0 +1,401 @@
+#!/usr/bin/env python3
+"""Sweep: run a scenario over a grid of communication and swarm settings and several
+seeds, in parallel, and report per grid cell the mean and a 95 % confidence interval
+over the seeds of the tracking error, the formation error, the closed-loop cost, the
+prediction error and the control-step time.
+
+  python bench/sweep.py                                         drops 0-0.9, paper_tuned, 5 seeds
+  python bench/sweep.py --grid drop=0,0.3,0.6,0.9 --grid delay=0,5 --mode async
+  python bench/sweep.py --grid exchange-every=1,2,5,10,25,100 --runtime distributed
+  python bench/sweep.py ring5_tuned --grid particles=20,50,100 --duration 30 --seeds 0 1 2 3 4 5 6 7
+
+A grid axis is any numeric scenario flag of launch.py, by its name: drop, delay, jitter,
+burst (P_ENTER:P_EXIT), exchange-every, particles, generations, ... (see --help of
+launch.py); several --grid axes make their product. Every other scenario flag of
+launch.py (--duration, --mode, --particles, ...) sets all runs. Every cell x seed is one
+run in OUT/runs/<cell>-seed<s>/ (its metrics.csv, summary.json). OUT (--out, default
+runs/sweep-<timestamp>/) gets:
+
+  runs.csv   one row per run: the axes, seed, status, its figures (below), wall_s, run_dir, error
+  sweep.csv  one row per cell: the axes, runs ok, then for each figure its mean and ci95
+             (the half-width of the 95 % confidence interval of the mean: Student's t over
+             the seeds, t(0.975, n-1) s / sqrt(n); empty for a single run)
+  sweep.md   the same as a Markdown table, mean +- ci95
+  sweep.png  each figure against the first axis, one line per value of the second, error
+             bars the 95 % intervals
+
+Figures: e_T, e_F, closed_loop_cost, prediction_error (each the mean over the second half
+of a run, in m, m, cost units, m), step_ms (median control-step time), rounds (best
+messages a robot sends per control step: G/K + 1 with K = exchange-every).
+
+Exit status: 0 every run succeeded, 1 some run failed (its row marked failed, the sweep
+goes on), 2 bad flag, grid value or scenario (named), 130 interrupted.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import itertools
+import json
+import math
+import multiprocessing as mp
+import os
+import sys
+import time
+import traceback
+from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+from concurrent.futures.process import BrokenProcessPool
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+from broker_free_sim import scenario as scenario_mod  # noqa: E402
+from broker_free_sim.validation import ScenarioError  # noqa: E402
+from runtime import cli  # noqa: E402
+
+PROG = "sweep.py"
+RUNTIMES = ("inprocess", "distributed")
+FIGURES = ("e_T", "e_F", "closed_loop_cost", "prediction_error", "step_ms", "rounds")
+UNITS = {"e_T": "m", "e_F": "m", "closed_loop_cost": "", "prediction_error": "m", "step_ms": "ms", "rounds": ""}
+AXES = {f.name: f for f in cli.FLAGS if f.type in (int, float) and f.field != "seed"}
+FIGSIZE, DPI = (15.0, 8.0), 100  # -> 1500 x 800 pixels
+
+
+class SweepError(ValueError):
+    """A bad grid value or flag: exit status 2, with this message."""
+
+
+@dataclass(frozen=True)
+class Axis:
+    """One --grid axis: a scenario flag and its values (flag units)."""
+
+    flag: cli.Flag
+    values: tuple
+
+    def label(self, value) -> str:
+        return f"{self.flag.name}={format_value(value)}"
+
+
+def format_value(value) -> str:
+    return ":".join(f"{v:g}" for v in value) if isinstance(value, tuple) else f"{value:g}"
+
+
+def parse_axis(text: str) -> Axis:
+    """'drop=0,0.3' -> Axis; argparse turns a ValueError into exit status 2 naming --grid."""
+    name, eq, values = text.partition("=")
+    flag = AXES.get(name.strip())
+    if not eq or flag is None:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected NAME=V1,V2,... with NAME one of {', '.join(AXES)}")
+    try:
+        parsed = tuple(tuple(flag.type(x) for x in v.split(":")) if flag.nargs else flag.type(v)
+                       for v in values.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r}: {name} takes {'P:Q pairs' if flag.nargs else flag.type.__name__}"
+                                         " values, comma-separated") from None
+    if flag.nargs and any(len(v) != flag.nargs for v in parsed):
+        raise argparse.ArgumentTypeError(f"{text!r}: each {name} value is {flag.nargs} numbers joined by ':'")
+    return Axis(flag, tuple(dict.fromkeys(parsed)))
+
+
+@dataclass(frozen=True)
+class Point:
+    """One run: a cell of the grid (axis values, flag units) and a seed."""
+
+    cell: tuple
+    seed: int
+
+    def name(self, axes) -> str:
+        return "-".join(a.label(v) for a, v in zip(axes, self.cell)).replace("=", "") + f"-seed{self.seed}"
+
+
+# ---------------------------------------------------------------- command line
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog=PROG, description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("scenario", nargs="?", default="paper_tuned",
+                   help="scenario TOML file or a name in scenarios/ (default: paper_tuned, which converges)")
+    g = p.add_argument_group("the grid (every cell x seed is one run)")
+    g.add_argument("--grid", type=parse_axis, action="append", metavar="NAME=V1,V2,...",
+                   help="an axis: a numeric scenario flag and its values; repeat for a product "
+                        "(default: drop=0,0.3,0.6,0.9)")
+    g.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2, 3, 4], metavar="SEED",
+                   help="run seeds (default 0 1 2 3 4); at least 2 for an interval")
+    r = p.add_argument_group("every run")
+    r.add_argument("--runtime", choices=RUNTIMES, default="inprocess",
+                   help="inprocess (one process per run) or distributed (Zenoh peer processes); default inprocess")
+    o = p.add_argument_group("execution and output")
+    o.add_argument("--jobs", type=int, default=None, metavar="J",
+                   help=f"runs at once (default: the number of cores, {os.cpu_count()}, in-process; 1 distributed, "
+                        "each run being several processes already)")
+    o.add_argument("--out", type=Path, default=None, metavar="DIR", help="output folder (default runs/sweep-<timestamp>/)")
+    cli.add_scenario_flags(p)
+    p.set_defaults(duration=20.0)
+    return p
+
+
+def scenarios(args, axes, points) -> dict:
+    """Each point's validated scenario tables; SweepError naming the flag or the grid value."""
+    fixed = cli.overrides(args)
+    sources = {}
+    for pt in points:
+        ov = {**fixed, "seed": pt.seed}
+        for axis, value in zip(axes, pt.cell):
+            ov[axis.flag.field] = axis.flag.to_field(list(value) if isinstance(value, tuple) else value)
+        try:
+            sources[pt] = scenario_mod.load(args.scenario, ov).source
+        except ScenarioError as e:
+            axis = next((a for a in axes if cli.flag_of(e.field) is a.flag), None)
+            where = f"--grid {axis.label(pt.cell[axes.index(axis)])}: " if axis else ""
+            raise SweepError(where + cli.describe(e, args)) from None
+    return sources
+
+
+# ---------------------------------------------------------------- one run (in a worker process)
+
+
+def run_point(source: dict, runtime: str, run_dir: str) -> dict:
+    """Run one point into run_dir; its figures, or status 'failed' and the error. Never raises."""
+    t0 = time.perf_counter()
+    out = Path(run_dir)
+    row = {"status": "ok", "run_dir": run_dir, "error": ""}
+    try:
+        sc = scenario_mod.from_dict(source)
+        if runtime == "inprocess":
+            from runtime.inprocess import run_inprocess
+            summary = run_inprocess(sc, out, quiet=True, record=None, plots=False)
+        else:
+            from runtime.launcher import run_distributed
+            status = run_distributed(sc, out, quiet=True, record=None)
+            if status != 0:
+                raise RuntimeError(f"distributed run ended with status {status}")
+            summary = json.loads((out / "summary.json").read_text())
+        row.update(figures(summary))
+    except Exception as e:  # reported in the row; the sweep goes on
+        traceback.print_exc(file=sys.stderr)
+        row.update(status="failed", error=f"{type(e).__name__}: {e}")
+    row["wall_s"] = time.perf_counter() - t0
+    return row
+
+
+def figures(summary: dict) -> dict:
+    """The sweep's figures of one run's summary.json."""
+    ticks, robots = summary["ticks"], summary["robots"]
+    return {"e_T": summary["tracking_error"]["mean_last_half"], "e_F": summary["formation_error"]["mean_last_half"],
+            "closed_loop_cost": summary["closed_loop_cost"]["mean_last_half"],
+            "prediction_error": summary["prediction_error"]["mean_last_half"],
+            "step_ms": summary["step_time_ms"]["median"],
+            "rounds": summary["messages"]["sent"] / (ticks * robots) if ticks else None}
+
+
+# ---------------------------------------------------------------- statistics and outputs
+
+
+def interval(values) -> tuple[float, float | None]:
+    """Mean and the half-width of its 95 % confidence interval (Student's t; None for n < 2)."""
+    from scipy.stats import t
+    x = np.asarray([v for v in values if v is not None], float)
+    if x.size == 0:
+        return math.nan, None
+    if x.size < 2:
+        return float(x.mean()), None
+    return float(x.mean()), float(t.ppf(0.975, x.size - 1) * x.std(ddof=1) / math.sqrt(x.size))
+
+
+def aggregate(axes, points, rows) -> list[dict]:
+    """Per cell: its axis values, the runs and those that succeeded, mean and ci95 of each figure."""
+    cells = []
+    for cell in dict.fromkeys(pt.cell for pt in points):
+        runs = [rows[pt] for pt in points if pt.cell == cell]
+        ok = [r for r in runs if r["status"] == "ok"]
+        agg = {"cell": cell, "runs": len(runs), "ok": len(ok)}
+        for name in FIGURES:
+            agg[name] = interval([r.get(name) for r in ok])
+        cells.append(agg)
+    return cells
+
+
+def _cell(v) -> str:
+    if v is None or (isinstance(v, float) and math.isnan(v)):
+        return ""
+    return repr(v) if isinstance(v, float) else str(v)
+
+
+def write_runs(path: Path, axes, points, rows) -> None:
+    with open(path, "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow([a.flag.name for a in axes] + ["seed", "status", *FIGURES, "wall_s", "run_dir", "error"])
+        for pt in points:
+            if pt in rows:
+                r = rows[pt]
+                w.writerow([format_value(v) for v in pt.cell] + [pt.seed, r["status"]]
+                           + [_cell(r.get(k)) for k in (*FIGURES, "wall_s", "run_dir", "error")])
+
+
+def write_cells(path: Path, axes, cells) -> None:
+    with open(path, "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow([a.flag.name for a in axes] + ["runs", "ok"] + [f"{n}_{s}" for n in FIGURES for s in ("mean", "ci95")])
+        for c in cells:
+            w.writerow([format_value(v) for v in c["cell"]] + [c["runs"], c["ok"]]
+                       + [_cell(x) for n in FIGURES for x in c[n]])
+
+
+def _pm(mean, ci) -> str:
+    if math.isnan(mean):
+        return "-"
+    return f"{mean:.3g}" + ("" if ci is None else f" ± {ci:.2g}")
+
+
+def write_markdown(path: Path, axes, cells, about: str) -> None:
+    heads = [f"{n} [{UNITS[n]}]" if UNITS[n] else n for n in FIGURES]
+    lines = [f"# Sweep: {about}", "",
+             "Mean ± half-width of the 95 % confidence interval over the seeds (Student's t); failed runs left out. "
+             "e_T, e_F, closed_loop_cost, prediction_error: means over the second half of each run; step_ms: "
+             "median control-step time; rounds: best messages per robot and control step.", "",
+             "| " + " | ".join([a.flag.name for a in axes] + ["runs ok"] + heads) + " |",
+             "|" + "---:|" * (len(axes) + 1 + len(FIGURES))]
+    for c in cells:
+        lines.append("| " + " | ".join([format_value(v) for v in c["cell"]] + [f"{c['ok']}/{c['runs']}"]
+                                       + [_pm(*c[n]) for n in FIGURES]) + " |")
+    path.write_text("\n".join(lines) + "\n")
+
+
+def write_plot(path: Path, axes, cells, about: str) -> None:
+    from matplotlib.figure import Figure  # the Agg canvas, no pyplot state
+
+    fig = Figure(figsize=FIGSIZE, dpi=DPI)
+    panels = fig.subplots(2, 3).ravel()
+    first, rest = axes[0], axes[1:]
+    groups = dict.fromkeys(c["cell"][1:] for c in cells)
+    x_of = (lambda v: v[0]) if first.flag.nargs else (lambda v: v)
+    xs = [x_of(v) for v in first.values]
+    for ax, name in zip(panels, FIGURES):
+        for group in groups:
+            pts = [(x_of(c["cell"][0]), *c[name]) for c in cells if c["cell"][1:] == group]
+            x, y, err = (np.array([np.nan if v is None else v for v in col], float) for col in zip(*pts))
+            label = ", ".join(a.label(v) for a, v in zip(rest, group)) or None
+            ax.errorbar(x, y, yerr=np.nan_to_num(err), marker="o", capsize=3, label=label)
+        ax.set_xlabel(first.flag.name + (" (P_ENTER)" if first.flag.nargs else ""))
+        ax.set_ylabel(f"{name} [{UNITS[name]}]" if UNITS[name] else name)
+        if min(xs) > 0 and max(xs) / min(xs) >= 10:
+            ax.set_xscale("log")
+        finite = [c[name][0] for c in cells if c[name][0] > 0]
+        if name not in ("rounds",) and finite and max(finite) / min(finite) >= 10:
+            ax.set_yscale("log")
+        ax.grid(True, alpha=0.3)
+    if rest:
+        panels[0].legend(fontsize="small")
+    fig.suptitle(about + "\nmean and 95 % confidence interval over the seeds", fontsize="medium")
+    fig.tight_layout()
+    fig.savefig(path, dpi=DPI)
+
+
+def write_outputs(out: Path, axes, points, rows, about: str) -> list[dict]:
+    write_runs(out / "runs.csv", axes, points, rows)
+    cells = aggregate(axes, points, rows)
+    write_cells(out / "sweep.csv", axes, cells)
+    write_markdown(out / "sweep.md", axes, cells, about)
+    try:
+        write_plot(out / "sweep.png", axes, cells, about)
+    except Exception as e:  # the figures are in sweep.csv and sweep.md already
+        print(f"{PROG}: warning: could not draw sweep.png: {e}", file=sys.stderr)
+    return cells
+
+
+# ---------------------------------------------------------------- the sweep
+
+
+def sweep(args, axes, points, sources, out: Path, jobs: int) -> dict:
+    """Run every point in a spawn-context process pool; rows by point as they finish."""
+    rows: dict[Point, dict] = {}
+    progress = cli.Progress(len(points), label=PROG)
+    with ProcessPoolExecutor(max_workers=min(jobs, len(points)), mp_context=mp.get_context("spawn")) as pool:
+        futures = {pool.submit(run_point, sources[pt], args.runtime, str(out / "runs" / pt.name(axes))): pt
+                   for pt in points}
+        pending = set(futures)
+        try:
+            while pending:
+                done, pending = wait(pending, return_when=FIRST_COMPLETED)
+                for fut in done:
+                    pt = futures[fut]
+                    try:
+                        rows[pt] = fut.result()
+                    except BrokenProcessPool as e:  # a worker died: this and every later run fail
+                        rows[pt] = {"status": "failed", "run_dir": str(out / "runs" / pt.name(axes)),
+                                    "error": f"worker process died ({e})"}
+                    report(len(rows), len(points), axes, pt, rows[pt], progress)
+                write_runs(out / "runs.csv", axes, points, rows)  # partial results so far
+        except KeyboardInterrupt:
+            for fut in pending:
+                fut.cancel()
+            raise
+        finally:
+            progress.close()
+    return rows
+
+
+def report(i: int, n: int, axes, pt: Point, row: dict, progress: cli.Progress) -> None:
+    what = f"e_F {row['e_F']:.3g} m" if row["status"] == "ok" else f"FAILED: {row['error']}"
+    text = f"{', '.join(a.label(v) for a, v in zip(axes, pt.cell))} seed {pt.seed}: {what}, wall {row['wall_s']:.1f} s"
+    if progress.enabled:
+        progress.update(i, text)
+    else:
+        print(f"[{i:>{len(str(n))}}/{n}] {text}", file=sys.stderr, flush=True)
+
+
+def main(argv=None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    axes = args.grid or [parse_axis("drop=0,0.3,0.6,0.9")]
+    names = [a.flag.name for a in axes]
+    if len(set(names)) != len(names):
+        parser.error(f"--grid: an axis given twice ({', '.join(names)})")
+    for a in axes:
+        if getattr(args, a.flag.dest) is not None:
+            parser.error(f"--{a.flag.name} is a grid axis: give it either as --grid or as a flag")
+    if args.jobs is not None and args.jobs < 1:
+        parser.error("--jobs must be >= 1")
+    if min(args.seeds) < 0:
+        parser.error("--seeds must be >= 0")
+    seeds = list(dict.fromkeys(args.seeds))
+    points = [Point(cell, s) for cell in itertools.product(*(a.values for a in axes)) for s in seeds]
+    try:
+        sources = scenarios(args, axes, points)
+    except SweepError as e:
+        print(f"{PROG}: error: {e}", file=sys.stderr)
+        return 2
+    sc = scenario_mod.from_dict(next(iter(sources.values())))
+    jobs = args.jobs or (1 if args.runtime == "distributed" else (os.cpu_count() or 1))
+    fixed = " ".join(f"--{f.name} {format_value(tuple(v)) if isinstance(v, list) else v}"
+                     for f in cli.FLAGS if (v := getattr(args, f.dest)) is not None)
+    about = (f"{sc.name}, {args.runtime}, {sc.network.mode} mode, {sc.robots} robots, {sc.duration:g} s, "
+             f"{sc.swarm.particles} particles x {sc.swarm.generations} generations, {len(seeds)} seeds"
+             + (f" ({fixed})" if fixed else ""))
+    out = args.out or cli.default_out_dir("sweep")
+    (out / "runs").mkdir(parents=True, exist_ok=True)
+    print(f"{PROG}: {len(points)} runs ({about}), {min(jobs, len(points))} at a time, into {out}",
+          file=sys.stderr, flush=True)
+    if args.runtime == "inprocess":
+        from runtime.roles import warm_up
+        warm_up(sc)  # compile the numba kernels once, here; the workers load them from the cache
+    t0 = time.perf_counter()
+    try:
+        rows = sweep(args, axes, points, sources, out, jobs)
+    except KeyboardInterrupt:
+        print(f"\n{PROG}: interrupted; the finished runs are in {out / 'runs.csv'}", file=sys.stderr)
+        return 130
+    write_outputs(out, axes, points, rows, about)
+    failed = sum(r["status"] != "ok" for r in rows.values())
+    print(f"{PROG}: {len(points)} runs in {time.perf_counter() - t0:.1f} s, {failed} failed; {out / 'sweep.md'}, "
+          "sweep.csv, runs.csv, sweep.png", file=sys.stderr)
+    print((out / "sweep.md").read_text())
+    return 1 if failed else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
