@@ -1,13 +1,15 @@
 #!/usr/bin/env python3
-"""Distributed benchmark: control-step time of the paper scenario and of ring scenarios
-(6, 12, 24 robots), split into compute and exchange wait, real-time factor with and
-without recording, the Zenoh one-way latency and lockstep round measured in the same
-invocation, and the in-process figures of the same scenarios beside them.
+"""Distributed benchmark: the control-step time of the paper scenario and of ring
+scenarios, beside the Zenoh one-way latency, the lockstep round (the same exchange with
+no computation) and the in-process step of the same scenario, all measured in this one
+invocation; and the step's time split per exchange round (publish, blocked waiting,
+decode, compute: medians over agents and ticks, divided by the rounds per step).
 
-Targets (2-core machine): paper scenario in sync mode at 2x real time or better (<= 50 ms
-per control step), and within 1.25x of generations x the lockstep round.
+Targets (2-core machine, paper scenario, sync): distributed step <= 3.5x the in-process
+step, real-time factor >= 3, step <= 1.25x generations x the lockstep round; ring of 24
+robots <= 180 ms per step.
 
-  python bench/distributed.py [--duration 5] [--rings 6 12 24] [--no-recording-run]
+  python bench/distributed.py [--duration 10] [--rings 6 12 24] [--no-recording-run]
 """
 
 from __future__ import annotations
@@ -38,10 +40,12 @@ def distributed(sc, record: bool) -> dict:
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--duration", type=float, default=5.0, help="simulated seconds per run (default 5)")
+    p.add_argument("--duration", type=float, default=10.0, help="simulated seconds per run (default 10)")
     p.add_argument("--rings", type=int, nargs="*", default=[6, 12, 24], help="ring sizes to run")
     p.add_argument("--no-recording-run", action="store_true", help="skip the paper run with recording")
     a = p.parse_args(argv)
+    if a.duration <= 0 or any(n < 3 for n in a.rings):
+        p.error("--duration > 0 and ring sizes >= 3")
 
     one_way = lockstep.measure(2, 1000, pingpong=True)
     print(f"Zenoh one-way latency (median, half round trip): {one_way * 1e6:.0f} us")
@@ -49,19 +53,19 @@ def main(argv=None) -> int:
     for n in a.rings:
         cases.append((f"ring{n}", scenario.load(None, {"duration": a.duration, "robots.count": n, "graph.kind": "ring",
                                                         "formation.pattern": "polygon"}), "ring"))
-    header = (f"{'scenario':16}{'robots':>7}{'round ms':>10}{'step med':>10}{'p95':>8}{'compute':>9}"
-              f"{'wait':>8}{'rtf':>7}{'step/G*round':>14}{'inproc ms':>11}{'dist/inproc':>12}")
-    rows = []
+    print(f"{'scenario':16}{'robots':>7}{'round ms':>10}{'step med':>10}{'p95':>8}{'rtf':>7}{'step/G*round':>14}"
+          f"{'inproc ms':>11}{'dist/inproc':>12}   per round [us]: publish  blocked  decode  compute")
     for name, sc, graph in cases:
         round_s = lockstep.measure(sc.robots, 300, graph)
         d = distributed(sc, record=False)
         ip = measure_inprocess(sc)
         st = d["step_time_ms"]
-        ratio_round = st["median"] / (sc.swarm.generations * round_s * 1e3)
-        rows.append(f"{name:16}{sc.robots:>7}{round_s * 1e3:>10.3f}{st['median']:>10.1f}{st['p95']:>8.1f}"
-                    f"{st['compute']['median']:>9.1f}{st['wait']['median']:>8.1f}{d['real_time_factor']:>7.2f}"
-                    f"{ratio_round:>14.2f}{ip['median_ms']:>11.1f}{st['median'] / ip['median_ms']:>12.1f}")
-        print(rows[-1] if len(rows) > 1 else header + "\n" + rows[-1], flush=True)
+        rounds = d["messages"]["sent"] / (d["ticks"] * d["robots"])  # bests per agent and step: G / K + 1
+        split = {k: 1e3 * st[k]["median"] / rounds for k in ("publish", "wait", "decode", "compute")}
+        print(f"{name:16}{sc.robots:>7}{round_s * 1e3:>10.3f}{st['median']:>10.1f}{st['p95']:>8.1f}"
+              f"{d['real_time_factor']:>7.2f}{st['median'] / (sc.swarm.generations * round_s * 1e3):>14.2f}"
+              f"{ip['median_ms']:>11.1f}{st['median'] / ip['median_ms']:>12.1f}   {'':16}{split['publish']:>7.0f}"
+              f"{split['wait'] - split['decode']:>9.0f}{split['decode']:>8.0f}{split['compute']:>9.0f}", flush=True)
     if not a.no_recording_run:
         sc = cases[0][1]
         t0 = time.perf_counter()

@@ -45,7 +45,12 @@ def _peer(idx, n, neighbours, endpoints, rounds, run_id, results, pingpong):
             inbox.offer(msg)
 
         def receive(r):  # bounded: a peer that died ends the benchmark, not the machine
-            if not node.pump_until(offer, lambda: not inbox.waiting_for((0, r)), time.monotonic() + 30.0):
+            awaited = []
+
+            def done():
+                awaited[:] = inbox.waiting_for((0, r))
+                return not awaited
+            if not node.pump_until(offer, done, time.monotonic() + 30.0, prefer=lambda: f"best/{awaited[0]}"):
                 raise RuntimeError(f"peer {idx}: round {r} not complete within 30 s")
             inbox.take((0, r))
 

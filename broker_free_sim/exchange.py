@@ -128,7 +128,7 @@ class Inbox:
             setattr(self, name, [0] * len(self.neighbours))
 
 
-def telemetry(report: dict, inbox: Inbox, wait_s: float, rejected: int = 0) -> Telemetry:
-    """A tick's Telemetry: what the agent reports of its step (Agent.report) and its
-    inbox's per-link counts, which this takes."""
-    return Telemetry(**report, wait_s=wait_s, rejected=rejected, **inbox.take_counts())
+def telemetry(report: dict, inbox: Inbox, rejected: int = 0, **times) -> Telemetry:
+    """A tick's Telemetry: what the agent reports of its step (Agent.report), its inbox's
+    per-link counts, which this takes, and the transport's part of the time split."""
+    return Telemetry(**report, rejected=rejected, **times, **inbox.take_counts())

@@ -77,10 +77,12 @@ class Pose:
 
 
 def spec(s, **kw):
-    """A dataclass field declared with its wire spec (`link_count=True`: a per-link counter)."""
+    """A dataclass field declared with its wire spec; `link_count=True`: a per-link counter,
+    `time_split=True`: one part of a control step's time."""
     meta = {"spec": s}
-    if kw.pop("link_count", False):
-        meta["link_count"] = True
+    for flag in ("link_count", "time_split"):
+        if kw.pop(flag, False):
+            meta[flag] = True
     return field(metadata=meta, **kw)
 
 
@@ -157,14 +159,20 @@ class Telemetry:
     model), late (arrived after the generation it was meant for), missed (generations
     that went on without that neighbour's particle); age is how old, in ticks, the
     neighbour's plan used at the end of the tick was (-1: none ever received).
+
+    The time split of the step (s): compute (the swarm), wait (for neighbours' particles,
+    decoding them included), publish (encoding and handing this agent's messages to the
+    transport), decode (of what came in while waiting). In-process only compute counts.
     """
 
     robot: int = spec(ROBOT)
     tick: int = spec(COUNT)
     best_cost: np.ndarray = spec(Floats(("<=generations",), nonneg=True))  # global best after each generation
     spread: np.ndarray = spec(Floats(("=best_cost",), nonneg=True))  # RMS particle distance from the mean
-    compute_s: float = spec(Real(nonneg=True))
-    wait_s: float = spec(Real(nonneg=True))
+    compute_s: float = spec(Real(nonneg=True), time_split=True)
+    wait_s: float = spec(Real(nonneg=True), default=0.0, time_split=True)
+    publish_s: float = spec(Real(nonneg=True), default=0.0, time_split=True)
+    decode_s: float = spec(Real(nonneg=True), default=0.0, time_split=True)
     sent: int = spec(COUNT, default=0)
     rejected: int = spec(COUNT, default=0)
     neighbours: np.ndarray = spec(Ints((None,), robot_ids=True), default_factory=_ints0)
@@ -210,3 +218,4 @@ class Metrics:
 
 KINDS = {cls.__name__.lower(): cls for cls in (State, Best, Control, Telemetry, Metrics)}
 LINK_COUNTS = tuple(f.name for f in fields(Telemetry) if f.metadata.get("link_count"))
+TIME_SPLIT = tuple(f.name for f in fields(Telemetry) if f.metadata.get("time_split"))

@@ -9,7 +9,7 @@ from pathlib import Path
 
 import numpy as np
 
-from broker_free_sim.messages import LINK_COUNTS, Metrics
+from broker_free_sim.messages import LINK_COUNTS, TIME_SPLIT, Metrics
 from broker_free_sim.scenario import Scenario
 
 
@@ -139,8 +139,7 @@ class TelemetryLog:
     """Aggregates agents' telemetry: time split per step and message counts per link."""
 
     def __init__(self):
-        self.compute_s: list[float] = []
-        self.wait_s: list[float] = []
+        self.times: dict[str, list[float]] = {name: [] for name in TIME_SPLIT}  # per agent and tick
         self.sent = 0
         self.rejected = 0
         self.links: dict[str, dict[str, int]] = {}
@@ -148,8 +147,8 @@ class TelemetryLog:
         self.ticks_seen: dict[int, int] = {}  # robot -> last tick reported
 
     def add(self, tel) -> None:
-        self.compute_s.append(tel.compute_s)
-        self.wait_s.append(tel.wait_s)
+        for name, values in self.times.items():
+            values.append(getattr(tel, name))
         self.sent += int(tel.sent)
         self.sent_by[tel.robot] = self.sent_by.get(tel.robot, 0) + int(tel.sent)
         self.rejected += int(tel.rejected)

@@ -41,10 +41,11 @@ class AgentProcess:
     def live(self, i: int) -> bool:
         return str(i) in self.node.alive
 
-    def wait(self, done) -> None:
+    def wait(self, done, prefer=None) -> None:
         """Take messages until done() or this generation's deadline; the time counts as waiting."""
         t0 = time.monotonic()
-        self.node.pump_until(self.handle, done, min(t0 + self.timeout, self.tick_deadline), self.inbox.release)
+        self.node.pump_until(self.handle, done, min(t0 + self.timeout, self.tick_deadline), self.inbox.release,
+                             prefer)
         self.wait_s += time.monotonic() - t0
 
     def exchange(self, bests: dict) -> dict:
@@ -55,7 +56,12 @@ class AgentProcess:
             return {self.robot: None}
         stamp = (best.tick, best.generation)
         if self.mode != "async":  # sync, and realtime within the tick's budget
-            self.wait(lambda: not self.inbox.waiting_for(stamp, self.live))
+            awaited = []
+
+            def done():
+                awaited[:] = self.inbox.waiting_for(stamp, self.live)
+                return not awaited
+            self.wait(done, lambda: f"best/{awaited[0]}")  # block on a neighbour still to come
         else:  # async: never wait, take whatever has arrived
             self.node.drain(self.handle)
             self.inbox.release(time.monotonic())
@@ -72,7 +78,7 @@ class AgentProcess:
         """Wait for the state of a tick after `after_tick`; None once the plant is gone."""
         def ready():
             return (self.state is not None and self.state.tick > after_tick) or "plant" not in self.node.alive
-        self.node.pump_until(self.handle, ready)
+        self.node.pump_until(self.handle, ready, prefer=lambda: f"state/{self.robot}")
         s = self.state
         return s if s is not None and s.tick > after_tick else None
 
@@ -80,6 +86,7 @@ class AgentProcess:
         node, tick = self.node, -1
         while (state := self.next_state(tick)) is not None:
             tick, self.wait_s = state.tick, 0.0
+            node.take_spent()  # the tick's own time split from here
             stop = None
             if self.mode == "realtime":  # anytime CPSO: stop the generations when the budget is spent
                 self.tick_deadline = time.monotonic() + self.budget
@@ -88,7 +95,8 @@ class AgentProcess:
             node.publish(control[self.robot])
             self.await_finals(tick)
             rejected, self.rejected_before = node.rejects.count - self.rejected_before, node.rejects.count
-            node.publish(telemetry(self.agent.report(tick), self.inbox, self.wait_s, rejected))
+            node.publish(telemetry(self.agent.report(tick), self.inbox, rejected, wait_s=self.wait_s,
+                                   **node.take_spent()))
 
 
 def run_agent(scenario, robot: int, run_id: str, listen, connect, ready_timeout: float) -> int:

@@ -88,7 +88,7 @@ class InProcessRun:
         steps = {j: a.control_step(k, self.states[j].pose) for j, a in enumerate(self.agents) if self.active[j]}
         for j, control in run_steps(steps, self.exchange).items():
             bus.publish(control)
-            bus.publish(telemetry(self.agents[j].report(k), self.inbox[j], wait_s=0.0))
+            bus.publish(telemetry(self.agents[j].report(k), self.inbox[j]))
         record = plant.advance(self.controls)
         bus.publish(record)
         self.log.add(record)

@@ -38,6 +38,7 @@ class Node:
         self.rejects = codec.RejectLog()
         self.alive: set[str] = set()
         self.on_alive: Callable[[str, bool], None] | None = None
+        self.spent = {"publish_s": 0.0, "decode_s": 0.0}  # time in publish() and in decoding, since reset
         self.session = None
         self.bus: ZenohBus | None = None
 
@@ -48,35 +49,50 @@ class Node:
 
     def __exit__(self, *exc) -> None:
         self.rejects.flush()  # report rejections not yet logged
+        if self.bus is not None:
+            self.bus.close()
         if self.session is not None:
             self.session.close()
 
     def publish(self, msg) -> None:
+        t0 = time.perf_counter()
         self.bus.publish(msg.key(), codec.encode(msg, self.run_id))
+        self.spent["publish_s"] += time.perf_counter() - t0
 
-    def pump(self, handle, timeout: float | None) -> None:
+    def pump(self, handle, timeout: float, prefer: str | None = None) -> bool:
         """Wait up to `timeout` s (0: no wait) for the next event: hand a valid message to
         handle(key, msg), note a liveliness change; a malformed message is counted, logged
-        (rate-limited) and dropped."""
-        ev = self.bus.get(timeout)
+        (rate-limited) and dropped. `prefer`: the subscribed key a wait blocks on (the one
+        expected next). Whether there was an event."""
+        ev = self.bus.get(timeout, prefer)
         if ev is None:
-            return
+            return False
         kind, key, payload = ev
         if kind == ALIVE:
             (self.alive.add if payload else self.alive.discard)(key)
             if self.on_alive is not None:
                 self.on_alive(key, payload)
-            return
+            return True
+        t0 = time.perf_counter()
         msg = self.decoder.try_decode(payload, self.rejects, key)
+        self.spent["decode_s"] += time.perf_counter() - t0
         if msg is not None:
             handle(key, msg)
+        return True
+
+    def take_spent(self) -> dict:
+        """The time in publish() and in decoding since the last call, and reset it."""
+        spent, self.spent = self.spent, dict.fromkeys(self.spent, 0.0)
+        return spent
 
     def pump_until(self, handle, done: Callable[[], bool] | None = None, deadline: float = math.inf,
-                   wake: Callable[[float], float | None] | None = None) -> bool:
+                   wake: Callable[[float], float | None] | None = None,
+                   prefer: Callable[[], str | None] | None = None) -> bool:
         """Take events (see `pump`) until done() or the deadline (time.monotonic() s); whether done.
 
         wake(now), if given, runs before every check and returns the next time it must run
-        again (the release of a delayed message), or None.
+        again (the release of a delayed message), or None. prefer(), if given, names the
+        key expected next.
         """
         while True:
             now = time.monotonic()
@@ -86,12 +102,12 @@ class Node:
             if now >= deadline:
                 return False
             until = deadline if due is None else min(deadline, due)
-            self.pump(handle, min(until - now, MAX_WAIT_S))
+            self.pump(handle, min(until - now, MAX_WAIT_S), prefer() if prefer is not None else None)
 
     def drain(self, handle) -> None:
         """Take every event already queued, without waiting."""
-        while not self.bus.inbound.empty():
-            self.pump(handle, 0)
+        while self.pump(handle, 0):
+            pass
 
     def wait_for_peers(self, names, timeout: float, handle=None) -> None:
         """Block until every name in `names` has a liveliness token, or raise PeersMissing."""

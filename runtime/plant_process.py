@@ -74,7 +74,8 @@ class PlantProcess:
         for s in plant.states():
             node.publish(s)
         deadline = t0 + (self.period if self.realtime else self.scenario.network.control_timeout)
-        node.pump_until(self.handle, lambda: not self.missing_controls(k, waited), deadline)
+        node.pump_until(self.handle, lambda: not self.missing_controls(k, waited), deadline,
+                        prefer=lambda: "control/*")
         if self.realtime:
             self.deadline_misses += len(self.missing_controls(k, waited))
         record = plant.advance(self.controls)
@@ -93,7 +94,8 @@ class PlantProcess:
     def summary(self, wall_s: float) -> dict:
         t = self.telemetry
         step = percentiles_ms(self.step_times)
-        step["compute"], step["wait"] = percentiles_ms(t.compute_s), percentiles_ms(t.wait_s)
+        for name, values in t.times.items():  # compute, wait, publish, decode: per agent and tick
+            step[name.removesuffix("_s")] = percentiles_ms(values)
         return summary(self.log, "distributed", wall_s, self.step_times, step_time_ms=step,
                        messages=t.messages(self.node.rejects.count),
                        fallback_ticks=int(self.plant.fallback_ticks.sum()),
