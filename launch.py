@@ -45,6 +45,15 @@ def build_parser() -> argparse.ArgumentParser:
                    help="seconds to wait for the peers before tick 0 (default 30)")
     d.add_argument("--expect-logger", action="store_true",
                    help="plant role: wait for a logger role before tick 0")
+    d.add_argument("--credentials", type=Path, metavar="FILE",
+                   help="this role's credentials (mode 0600), made by --make-credentials for the run id")
+    d.add_argument("--make-credentials", type=Path, metavar="DIR",
+                   help="write fresh credentials for every role of run --run-id of this scenario into DIR "
+                        "(DIR/<role>.json, mode 0600; agent:<j> as agent-<j>.json), then exit")
+    s = p.add_argument_group("security")
+    s.add_argument("--insecure", action="store_true",
+                   help="no authentication and no access control: any process that reaches a port can join "
+                        "the run and steer a robot (debugging only)")
     cli.add_scenario_flags(p)
     return p
 
@@ -59,14 +68,37 @@ def main(argv=None) -> int:
     except ScenarioError as e:
         print(f"launch.py: error: {cli.describe(e, args)}", file=sys.stderr)
         return 2
+    if args.make_credentials:
+        return make_credentials(parser, args, sc)
     out = args.out or cli.default_out_dir(sc.name)
     record = None if args.no_record else (args.record or out / "run.rrd")
+    if args.insecure and not args.inprocess:
+        print("launch.py: warning: --insecure: the run is not authenticated; any process that reaches its ports "
+              "can join it and steer a robot", file=sys.stderr)
     if args.role:
         return run_one_role(parser, args, sc, out, record)
     if args.inprocess:
         return run_inprocess(parser, sc, out, args.quiet, record)
     from runtime.launcher import run_distributed
-    return run_distributed(sc, out, quiet=args.quiet, record=record, ready_timeout=args.ready_timeout)
+    return run_distributed(sc, out, quiet=args.quiet, record=record, ready_timeout=args.ready_timeout,
+                           insecure=args.insecure)
+
+
+def make_credentials(parser, args, sc) -> int:
+    from runtime import credentials
+    if not args.run_id:
+        parser.error("--make-credentials needs --run-id (the id every role of the run will use)")
+    args.make_credentials.mkdir(parents=True, exist_ok=True)
+    roles = credentials.roles(sc.robots)
+    for role, c in credentials.make(args.run_id, roles).items():
+        c.save(args.make_credentials / credentials_file(role))
+    print(f"launch.py: credentials of run {args.run_id} for {', '.join(roles)} in {args.make_credentials}/ "
+          "(mode 0600: copy each role's file to its machine only)")
+    return 0
+
+
+def credentials_file(role: str) -> str:
+    return role.replace(":", "-") + ".json"
 
 
 def run_inprocess(parser, sc, out: Path, quiet: bool, record) -> int:
@@ -93,8 +125,22 @@ def run_one_role(parser, args, sc, out: Path, record) -> int:
         parser.error("--role needs --run-id (the same for every role of the run)")
     if args.role == "logger" and record is None:
         parser.error("the logger role needs a recording (drop --no-record)")
+    scheme = "tcp" if args.insecure else "tls"
+    for endpoint in ([args.listen] if args.listen else []) + list(args.connect):
+        if not endpoint.startswith(f"{scheme}/"):
+            parser.error(f"endpoint {endpoint!r}: {'--insecure runs use tcp/' if args.insecure else 'authenticated runs use tls/'}"
+                         "HOST:PORT endpoints")
+    creds = None
+    if not args.insecure:
+        from runtime.credentials import Credentials, CredentialsError
+        if args.credentials is None:
+            parser.error("--role needs --credentials FILE (made by --make-credentials), or --insecure")
+        try:
+            creds = Credentials.load(args.credentials, args.run_id, args.role)
+        except CredentialsError as e:
+            parser.error(str(e))
     return role_main(args.role, role_options(sc, args.run_id, args.listen, args.connect, out, args.quiet,
-                                             args.ready_timeout, args.expect_logger, record))
+                                             args.ready_timeout, args.expect_logger, record, creds))
 
 
 if __name__ == "__main__":

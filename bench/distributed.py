@@ -2,8 +2,9 @@
 """Distributed benchmark: the control-step time of the paper scenario and of ring
 scenarios, beside the Zenoh one-way latency, the lockstep round (the same exchange with
 no computation) and the in-process step of the same scenario, all measured in this one
-invocation; and the step's time split per exchange round (publish, blocked waiting,
-decode, compute: medians over agents and ticks, divided by the rounds per step).
+invocation; the step's time split per exchange round (publish, blocked waiting,
+decode, compute: medians over agents and ticks, divided by the rounds per step); the
+cost of authentication (paper runs with and without it, alternately).
 
 Targets (2-core machine, paper scenario, sync): distributed step <= 3.5x the in-process
 step, real-time factor >= 3, step <= 1.25x generations x the lockstep round; ring of 24
@@ -29,10 +30,10 @@ from broker_free_sim import scenario  # noqa: E402
 from runtime.launcher import run_distributed  # noqa: E402
 
 
-def distributed(sc, record: bool) -> dict:
+def distributed(sc, record: bool, insecure: bool = False) -> dict:
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp)
-        status = run_distributed(sc, out, quiet=True, record=out / "run.rrd" if record else None)
+        status = run_distributed(sc, out, quiet=True, record=out / "run.rrd" if record else None, insecure=insecure)
         if status != 0:
             raise SystemExit(f"distributed run of {sc.name} failed with status {status}")
         return json.loads((out / "summary.json").read_text())
@@ -43,6 +44,8 @@ def main(argv=None) -> int:
     p.add_argument("--duration", type=float, default=10.0, help="simulated seconds per run (default 10)")
     p.add_argument("--rings", type=int, nargs="*", default=[6, 12, 24], help="ring sizes to run")
     p.add_argument("--no-recording-run", action="store_true", help="skip the paper run with recording")
+    p.add_argument("--security-pairs", type=int, default=2, metavar="N",
+                   help="paper runs authenticated and --insecure, alternately, N pairs (default 2; 0: none)")
     a = p.parse_args(argv)
     if a.duration <= 0 or any(n < 3 for n in a.rings):
         p.error("--duration > 0 and ring sizes >= 3")
@@ -66,6 +69,15 @@ def main(argv=None) -> int:
               f"{d['real_time_factor']:>7.2f}{st['median'] / (sc.swarm.generations * round_s * 1e3):>14.2f}"
               f"{ip['median_ms']:>11.1f}{st['median'] / ip['median_ms']:>12.1f}   {'':16}{split['publish']:>7.0f}"
               f"{split['wait'] - split['decode']:>9.0f}{split['decode']:>8.0f}{split['compute']:>9.0f}", flush=True)
+    if a.security_pairs > 0:  # authentication's cost: pairs on the same machine, alternately
+        sc, medians = cases[0][1], {True: [], False: []}
+        for _ in range(a.security_pairs):
+            for insecure in (False, True):
+                medians[insecure].append(distributed(sc, record=False, insecure=insecure)["step_time_ms"]["median"])
+        secure, plain = (sorted(medians[k])[len(medians[k]) // 2] for k in (False, True))
+        print(f"paper_triangle step, median of {a.security_pairs} runs each: authenticated (mutual TLS, access "
+              f"control) {secure:.1f} ms, --insecure {plain:.1f} ms: {100 * (secure / plain - 1):+.1f} %  "
+              f"(runs: {' '.join(f'{x:.1f}' for x in medians[False])} / {' '.join(f'{x:.1f}' for x in medians[True])})")
     if not a.no_recording_run:
         sc = cases[0][1]
         t0 = time.perf_counter()

@@ -6,7 +6,7 @@ for its neighbours' message of the same round (one subscriber per neighbour key)
 as the agents do, through the same bus, codec and inbox code. Also measures the one-way
 latency (half the round trip) between two peers. Loopback only, bounded rounds.
 
-  python bench/lockstep.py [--peers 4] [--rounds 1000] [--graph complete|ring]
+  python bench/lockstep.py [--peers 4] [--rounds 1000] [--graph complete|ring] [--insecure]
 """
 
 from __future__ import annotations
@@ -22,14 +22,14 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 
-def _peer(idx, n, neighbours, endpoints, rounds, run_id, results, pingpong):
+def _peer(idx, n, neighbours, endpoints, rounds, run_id, results, pingpong, credentials):
     from broker_free_sim import scenario
     from broker_free_sim.messages import Best
     from broker_free_sim.exchange import Inbox
     from runtime.node import Node
 
     sc = scenario.load(None, {"robots.count": n, "graph.kind": "complete", "swarm.generations": 100_000})
-    with Node(sc, run_id, endpoints[idx], endpoints[:idx]) as node:
+    with Node(sc, run_id, endpoints[idx], endpoints[:idx], credentials) as node:
         bus = node.bus
         for i in neighbours:
             bus.subscribe(f"best/{i}")
@@ -79,8 +79,10 @@ def _peer(idx, n, neighbours, endpoints, rounds, run_id, results, pingpong):
         time.sleep(0.3)  # keep the session until the others are done with it
 
 
-def measure(peers: int, rounds: int, graph: str = "complete", pingpong: bool = False) -> float:
-    """Seconds per lockstep round (mean over peers), or the one-way latency with pingpong."""
+def measure(peers: int, rounds: int, graph: str = "complete", pingpong: bool = False, insecure: bool = False) -> float:
+    """Seconds per lockstep round (mean over peers), or the one-way latency with pingpong;
+    authenticated as a run is (mutual TLS, access control) unless `insecure`."""
+    from runtime import credentials
     from broker_free_sim.formation import graph_neighbours
     from runtime.launcher import free_ports
     from runtime.transport import configure_zenoh_runtime
@@ -89,11 +91,13 @@ def measure(peers: int, rounds: int, graph: str = "complete", pingpong: bool = F
 
     n = 2 if pingpong else peers
     nbrs = graph_neighbours(graph, n)
-    endpoints = [f"tcp/127.0.0.1:{p}" for p in free_ports(n)]
+    endpoints = [f"{'tcp' if insecure else 'tls'}/127.0.0.1:{p}" for p in free_ports(n)]
     ctx = mp.get_context("spawn")
     results = ctx.Queue()
     run_id = f"lockstep{time.monotonic_ns() % 10**8}"
-    procs = [ctx.Process(target=_peer, args=(i, n, nbrs[i], endpoints, rounds, run_id, results, pingpong))
+    creds = {} if insecure else credentials.make(run_id, [f"agent:{i}" for i in range(n)])
+    procs = [ctx.Process(target=_peer, args=(i, n, nbrs[i], endpoints, rounds, run_id, results, pingpong,
+                                             creds.get(f"agent:{i}")))
              for i in range(n)]
     for p in procs:
         p.start()
@@ -114,11 +118,12 @@ def main(argv=None) -> int:
     p.add_argument("--peers", type=int, default=4)
     p.add_argument("--rounds", type=int, default=1000)
     p.add_argument("--graph", default="complete", choices=("complete", "ring"))
+    p.add_argument("--insecure", action="store_true", help="plain TCP, no access control (as launch.py --insecure)")
     a = p.parse_args(argv)
     if a.peers < 2 or a.rounds < 1:
         p.error("--peers >= 2 and --rounds >= 1")
-    one_way = measure(2, a.rounds, pingpong=True)
-    round_s = measure(a.peers, a.rounds, a.graph)
+    one_way = measure(2, a.rounds, pingpong=True, insecure=a.insecure)
+    round_s = measure(a.peers, a.rounds, a.graph, insecure=a.insecure)
     print(f"one-way latency (half round trip, median): {one_way * 1e6:.0f} us")
     print(f"lockstep round, {a.peers} peers, {a.graph}: {round_s * 1e3:.3f} ms")
     return 0

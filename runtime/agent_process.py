@@ -99,8 +99,8 @@ class AgentProcess:
                                    **node.take_spent()))
 
 
-def run_agent(scenario, robot: int, run_id: str, listen, connect, ready_timeout: float) -> int:
-    with Node(scenario, run_id, listen, connect) as node:
+def run_agent(scenario, robot: int, run_id: str, listen, connect, ready_timeout: float, credentials=None) -> int:
+    with Node(scenario, run_id, listen, connect, credentials) as node:
         proc = AgentProcess(node, robot)
         bus = node.bus
         bus.subscribe(f"state/{robot}")

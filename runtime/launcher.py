@@ -18,6 +18,7 @@ import time
 from multiprocessing.connection import wait
 from pathlib import Path
 
+from runtime import credentials
 from runtime.cli import summary_table
 from runtime.roles import role_options, run_role, warm_up
 from runtime.signals import Shutdown, install_signal_handlers
@@ -47,10 +48,13 @@ def describe_exit(code: int | None) -> str:
 
 class Launch:
     def __init__(self, scenario, out_dir: Path, quiet: bool = False, record: Path | None = None,
-                 ready_timeout: float = 30.0):
+                 ready_timeout: float = 30.0, insecure: bool = False):
         self.scenario, self.out_dir, self.quiet, self.record = scenario, out_dir, quiet, record
         self.run_id = secrets.token_hex(4)
         self.ready_timeout = ready_timeout
+        # fresh credentials for every role, kept in this process and handed over the spawn pipe
+        self.credentials = {} if insecure else credentials.make(self.run_id, self.roles())
+        self.scheme = "tcp" if insecure else "tls"
         self.procs: dict[str, mp.Process] = {}
         self.retired: list[mp.Process] = []  # killed on schedule: to reap, not failures
         self.endpoints: dict[str, str] = {}
@@ -58,12 +62,12 @@ class Launch:
         self.plant_conn, self._plant_end = self.ctx.Pipe()
 
     def roles(self) -> list[str]:
-        return ["plant"] + [f"agent:{j}" for j in range(self.scenario.robots)] + (
-            ["logger"] if self.record else [])
+        return credentials.roles(self.scenario.robots, logger=self.record is not None)
 
     def spawn(self, role: str, listen: str, connect: list[str]) -> None:
         opts = role_options(self.scenario, self.run_id, listen, connect, self.out_dir, self.quiet,
-                            self.ready_timeout, self.record is not None, self.record, os.getpid())
+                            self.ready_timeout, self.record is not None, self.record, self.credentials.get(role),
+                            os.getpid())
         if role == "plant":
             opts["supervisor"] = self._plant_end
         p = self.ctx.Process(target=run_role, args=(role, opts), name=role)
@@ -72,7 +76,7 @@ class Launch:
 
     def start(self) -> None:
         roles = self.roles()
-        endpoints = [f"tcp/127.0.0.1:{p}" for p in free_ports(len(roles))]
+        endpoints = [f"{self.scheme}/127.0.0.1:{p}" for p in free_ports(len(roles))]
         for i, role in enumerate(roles):
             self.spawn(role, endpoints[i], endpoints[:i])
         self.out_dir.mkdir(parents=True, exist_ok=True)
@@ -95,7 +99,7 @@ class Launch:
         elif what == "restart" and (p is None or p.exitcode is not None):
             if p is not None:
                 self.retired.append(self.procs.pop(role))
-            self.spawn(role, f"tcp/127.0.0.1:{free_ports(1)[0]}", list(self.endpoints.values()))
+            self.spawn(role, f"{self.scheme}/127.0.0.1:{free_ports(1)[0]}", list(self.endpoints.values()))
             self.write_pids()
 
     def supervise(self) -> int:
@@ -144,12 +148,13 @@ class Launch:
 
 
 def run_distributed(scenario, out_dir: Path, quiet: bool = False, record: Path | None = None,
-                    ready_timeout: float = 30.0) -> int:
-    """Spawn, supervise and stop a run; its exit status. Ctrl-C and SIGTERM stop every child."""
+                    ready_timeout: float = 30.0, insecure: bool = False) -> int:
+    """Spawn, supervise and stop a run; its exit status. Ctrl-C and SIGTERM stop every child.
+    insecure: no authentication and no access control (debugging only)."""
     install_signal_handlers()
     configure_zenoh_runtime()
     warm_up(scenario)  # compile the kernels once here; the children load them from the cache
-    launch = Launch(scenario, out_dir, quiet, record, ready_timeout)
+    launch = Launch(scenario, out_dir, quiet, record, ready_timeout, insecure)
     status, wait_first = 1, False
     try:
         launch.start()

@@ -14,7 +14,7 @@ from viz.recording import Recorder
 
 
 def run_logger(scenario, run_id: str, listen, connect, ready_timeout: float, record: Path,
-               out_dir: Path) -> int:
+               out_dir: Path, credentials=None) -> int:
     record.parent.mkdir(parents=True, exist_ok=True)
     recorder = Recorder(scenario, record, run_id)
 
@@ -26,7 +26,7 @@ def run_logger(scenario, run_id: str, listen, connect, ready_timeout: float, rec
             recorder.warn(f"robot {name} {'joined' if alive else 'lost'}")
 
     try:
-        with Node(scenario, run_id, listen, connect) as node:
+        with Node(scenario, run_id, listen, connect, credentials) as node:
             for key in ("state/*", "control/*", "telemetry/*", "metrics"):
                 node.bus.subscribe(key)
             node.bus.watch_alive("alive/**")

@@ -15,6 +15,7 @@ from typing import Callable
 import zenoh
 
 from broker_free_sim import codec
+from runtime.credentials import access_control
 from runtime.transport import ALIVE, ZenohBus, zenoh_config
 
 log = logging.getLogger("formation-mpc")
@@ -31,9 +32,12 @@ class Node:
     `on_alive(name, alive)`, when set, is called as liveliness tokens come and go.
     """
 
-    def __init__(self, scenario, run_id: str, listen: str | None, connect, lease_ms: int = 1000):
+    def __init__(self, scenario, run_id: str, listen: str | None, connect, credentials=None, lease_ms: int = 1000):
+        """credentials: this role's (runtime.credentials); None: an unauthenticated peer (--insecure)."""
         self.scenario, self.run_id = scenario, run_id
-        self.config = zenoh_config(listen, connect, lease_ms)
+        self.authenticated = credentials is not None
+        access = None if credentials is None else access_control(run_id, scenario.neighbours)
+        self.config = zenoh_config(listen, connect, lease_ms, credentials, access)
         self.decoder = codec.Decoder.for_scenario(scenario, run_id)
         self.rejects = codec.RejectLog()
         self.alive: set[str] = set()

@@ -99,13 +99,14 @@ class PlantProcess:
         return summary(self.log, "distributed", wall_s, self.step_times, step_time_ms=step,
                        messages=t.messages(self.node.rejects.count),
                        fallback_ticks=int(self.plant.fallback_ticks.sum()),
-                       deadline_misses=self.deadline_misses, agent_events=self.failures.events)
+                       deadline_misses=self.deadline_misses, agent_events=self.failures.events,
+                       authenticated=self.node.authenticated)
 
 
 def run_plant(scenario, run_id: str, listen, connect, out_dir: Path, ready_timeout: float,
-              quiet: bool = False, expect_logger: bool = False, supervisor=None) -> int:
+              quiet: bool = False, expect_logger: bool = False, supervisor=None, credentials=None) -> int:
     """Returns 0 when the run completed; Shutdown propagates after the outputs are written."""
-    with Node(scenario, run_id, listen, connect) as node:
+    with Node(scenario, run_id, listen, connect, credentials) as node:
         proc = PlantProcess(node, out_dir, supervisor)
         bus = node.bus
         bus.subscribe("control/*")

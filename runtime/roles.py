@@ -27,11 +27,12 @@ def parse_role(role: str, robots: int) -> tuple[str, int | None]:
 
 
 def role_options(sc, run_id: str, listen, connect, out: Path, quiet: bool, ready_timeout: float,
-                 expect_logger: bool, record: Path | None, parent_pid: int | None = None) -> dict:
-    """What role_main takes: plain, picklable values (they cross a spawn)."""
+                 expect_logger: bool, record: Path | None, credentials=None, parent_pid: int | None = None) -> dict:
+    """What role_main takes: plain, picklable values (they cross a spawn, through its pipe:
+    the role's credentials never appear on a command line)."""
     return {"scenario": sc.source, "run_id": run_id, "listen": listen, "connect": list(connect),
             "out": str(out), "quiet": quiet, "ready_timeout": ready_timeout, "expect_logger": expect_logger,
-            "record": str(record) if record else None, "parent_pid": parent_pid}
+            "record": str(record) if record else None, "credentials": credentials, "parent_pid": parent_pid}
 
 
 def warm_up(sc) -> None:
@@ -52,7 +53,7 @@ def role_main(role: str, opts: dict) -> int:
         sc = scenario_mod.from_dict(opts["scenario"])
         name, robot = parse_role(role, sc.robots)
         common = dict(run_id=opts["run_id"], listen=opts.get("listen"), connect=opts.get("connect", []),
-                      ready_timeout=opts.get("ready_timeout", 30.0))
+                      ready_timeout=opts.get("ready_timeout", 30.0), credentials=opts.get("credentials"))
         if name == "agent":
             warm_up(sc)
             from runtime.agent_process import run_agent

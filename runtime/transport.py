@@ -47,14 +47,17 @@ def configure_zenoh_runtime() -> None:
     os.environ.setdefault("ZENOH_RUNTIME", ZENOH_RUNTIME)
 
 
-def zenoh_config(listen: str | None, connect=(), lease_ms: int = 1000) -> zenoh.Config:
+def zenoh_config(listen: str | None, connect=(), lease_ms: int = 1000, credentials=None,
+                 access: dict | None = None) -> zenoh.Config:
     """A peer config from explicit keys: no multicast scouting (the default would announce
     the peer on the external interface), no scouting delay (it stalls open() by 500 ms).
 
     listen/connect are Zenoh endpoints such as tcp/127.0.0.1:7447 (the launcher hands out
     127.0.0.1 ones; other hosts only when a user passes them). The lease bounds how long a
     frozen peer stays alive: a killed peer's link closes and it is gone in milliseconds, a
-    frozen one (SIGSTOP) only when its lease runs out.
+    frozen one (SIGSTOP) only when its lease runs out. With `credentials`
+    (runtime.credentials) the peer speaks mutual TLS only (tls/ endpoints) and applies
+    the run's `access` control rules; without, plain TCP and no rules (--insecure).
 
     Not used: Zenoh's low-latency transport (transport/unicast/lowlatency). It shortened
     the paper scenario's step by about 10 % here, but with it 25 peers started together
@@ -69,6 +72,9 @@ def zenoh_config(listen: str | None, connect=(), lease_ms: int = 1000) -> zenoh.
         "scouting": {"multicast": {"enabled": False}, "delay": 0, "gossip": {"enabled": True}},
         "transport": {"link": {"tx": {"lease": lease_ms}, "rx": {"max_message_size": 1 << 20}}},
     }
+    if credentials is not None:
+        conf["transport"]["link"].update(protocols=["tls"], tls=credentials.tls())
+        conf["access_control"] = access
     return zenoh.Config.from_json5(json.dumps(conf))
 
 

@@ -12,7 +12,8 @@ import time
 
 import pytest
 
-from tests.proc_util import ROOT, kill_all, launch, metrics, pid_alive, read_pids, wait_for
+from tests.proc_util import (ROOT, finish, kill_all, launch, make_credentials, metrics, peer_config, pid_alive,
+                             read_pids, start_roles, wait_for)
 
 SMALL = ["--particles", "30", "--generations", "20"]
 EXACT = ["--exchange-timeout", "30"]  # bit-for-bit runs: a stall on a loaded machine must not become a miss
@@ -124,31 +125,19 @@ def test_killing_the_launcher_takes_its_children_down(tmp_path):
         assert all_gone(pids, 10.0)
 
 
-def test_roles_started_by_hand_give_the_launchers_result(tmp_path):
-    from runtime.launcher import free_ports
+def test_roles_started_by_hand_with_credentials_give_the_launchers_result(tmp_path):
     args = ["--duration", "2", *SMALL, *EXACT]
-    ports = free_ports(4)
-    eps = [f"tcp/127.0.0.1:{port}" for port in ports]
-    roles = ["plant", "agent:0", "agent:1", "agent:2"]
-    procs = []
-    try:
-        for i, role in enumerate(roles):
-            connect = ["--connect", *eps[:i]] if i else []
-            procs.append(launch(*args, "--role", role, "--run-id", "byhand", "--listen", eps[i], *connect,
-                                "--quiet", "--no-record", "--out", tmp_path / "roles"))
-        for p in procs:
-            p.communicate(timeout=90)
-            assert p.returncode == 0
-        assert (tmp_path / "roles" / "metrics.csv").read_text() == inprocess(tmp_path, "i", *args)
-    finally:
-        for p in procs:
-            if p.poll() is None:
-                p.kill()
-                p.communicate()
+    creds = make_credentials(tmp_path, "byhand", *args)
+    modes = {path.name: path.stat().st_mode & 0o777 for path in creds.iterdir()}
+    assert modes == dict.fromkeys(["plant.json", "logger.json", "agent-0.json", "agent-1.json", "agent-2.json"], 0o600)
+    procs, _ = start_roles(["plant", "agent:0", "agent:1", "agent:2"], "byhand", args, tmp_path / "roles", creds)
+    assert finish(procs) == [0, 0, 0, 0]
+    assert (tmp_path / "roles" / "metrics.csv").read_text() == inprocess(tmp_path, "i", *args)
+    assert json.loads((tmp_path / "roles" / "summary.json").read_text())["authenticated"] is True
 
 
 def test_missing_peers_fail_with_status_1_and_a_clear_error(tmp_path):
-    code, _, err = run_to_end("--role", "plant", "--run-id", "alone", "--listen", "tcp/127.0.0.1:0",
+    code, _, err = run_to_end("--role", "plant", "--run-id", "alone", "--listen", "tcp/127.0.0.1:0", "--insecure",
                               "--ready-timeout", "1", "--quiet", "--no-record", "--out", tmp_path / "x")
     assert code == 1
     assert "peers not seen within 1 s" in err and "0/ready" in err
@@ -208,8 +197,10 @@ def test_malformed_messages_are_rejected_counted_and_change_nothing(tmp_path):
     from runtime.transport import zenoh_config
     args = ["--duration", "30", *SMALL, *EXACT]
     out = tmp_path / "d"
+    # --insecure: this peer is not of the run, so in an authenticated run nothing it sends
+    # would arrive at all (test_security); here it does, and the decoder must refuse it
     garbage = [b"", b"\x00\xff" * 40, b"\x93\x01\x02", b"\x81\xa1v\xcb" + b"\x7f" * 8, b"not msgpack at all"]
-    with running(out, *args, "--no-record", min_ticks=3) as (p, pids):
+    with running(out, *args, "--no-record", "--insecure", min_ticks=3) as (p, pids):
         info = json.loads((out / "processes.json").read_text())
         prefix = f"cpso/{info['run_id']}/"
         # a well-formed best of robot 0, on robot 2's key: a robot speaking for another
@@ -237,27 +228,18 @@ def test_an_alive_but_silent_agent_gets_the_fallback_and_its_particles_are_misse
     import numpy as np
     import zenoh
 
-    from runtime.launcher import free_ports
-    from runtime.transport import zenoh_config
+    from broker_free_sim import scenario
     ticks, gens, control_timeout = 5, 5, 1.0
     args = ["--duration", str(ticks * 0.1), "--particles", "10", "--generations", str(gens),
             "--exchange-timeout", "0.02", "--control-timeout", str(control_timeout)]
-    eps = [f"tcp/127.0.0.1:{port}" for port in free_ports(3)]
-    out, procs = tmp_path / "silent", []
-    with zenoh.open(zenoh_config(None, eps)) as s:  # the silent agent, on loopback
+    creds, out = make_credentials(tmp_path, "silent", *args), tmp_path / "silent"
+    procs, eps = start_roles(["plant", "agent:0", "agent:2"], "silent", args, out, creds)
+    # the silent agent: a peer of the run with robot 1's credentials, on loopback
+    with zenoh.open(peer_config(eps, creds / "agent-1.json", scenario.load(None))) as s:
         tokens = [s.liveliness().declare_token(f"cpso/silent/alive/{name}") for name in ("1", "1/ready")]
         try:
-            for i, role in enumerate(("plant", "agent:0", "agent:2")):
-                procs.append(launch(*args, "--role", role, "--run-id", "silent", "--listen", eps[i],
-                                    "--connect", *eps[:i], "--quiet", "--no-record", "--out", out))
-            for p in procs:
-                p.communicate(timeout=90)
-                assert p.returncode == 0
+            assert finish(procs) == [0, 0, 0]
         finally:
-            for p in procs:
-                if p.poll() is None:
-                    p.kill()
-                    p.communicate()
             for t in tokens:
                 t.undeclare()
     summary = json.loads((out / "summary.json").read_text())
