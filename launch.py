@@ -79,6 +79,9 @@ def main(argv=None) -> int:
         return run_one_role(parser, args, sc, out, record)
     if args.inprocess:
         return run_inprocess(parser, sc, out, args.quiet, record)
+    if sc.controller != "cpso":
+        parser.error(f"controller {sc.controller} is one solver for the whole team, not one process per robot: "
+                     "run it with --inprocess")
     from runtime.launcher import run_distributed
     return run_distributed(sc, out, quiet=args.quiet, record=record, ready_timeout=args.ready_timeout,
                            insecure=args.insecure)
@@ -106,6 +109,9 @@ def run_inprocess(parser, sc, out: Path, quiet: bool, record) -> int:
     from runtime.signals import Shutdown, shutdown_on_signals
     if sc.network.mode == "realtime":
         parser.error("realtime mode runs the plant on the wall clock: drop --inprocess")
+    if sc.controller != "cpso" and (sc.network.kill or sc.network.restart or not sc.network.faults.is_null):
+        parser.error(f"controller {sc.controller}: one solver for the whole team has no links and no agents to "
+                     "fail; faults, --kill and --restart need --controller cpso")
     try:
         with shutdown_on_signals():  # Ctrl-C and SIGTERM: stop after writing the completed ticks
             run_inprocess(sc, out, quiet=quiet, record=record)

@@ -233,12 +233,12 @@ class Decoder:
                 return x
         elif type(s) is Real:
             bound = lim[s.bound] + _BOUND_TOL if s.bound else sys.float_info.max  # fails inf and NaN
-            nonneg, nan_at_start = s.nonneg, s.nan_at_start
+            nonneg, nan_at_start, nan = s.nonneg, s.nan_at_start, s.nan
             limit_text = f" within +-{lim[s.bound]:g}" if s.bound else ""
 
             def check(x, done):
                 if type(x) is not float or not (abs(x) <= bound and (x >= 0 or not nonneg)):
-                    if nan_at_start and type(x) is float and x != x and done.get("generation") == 0:
+                    if type(x) is float and x != x and (nan or (nan_at_start and done.get("generation") == 0)):
                         return x
                     raise DecodeError(f"{name}: {_show(x)} is not a finite{' non-negative' if nonneg else ''} "
                                       f"float{limit_text}" + (" (NaN only at generation 0)" if nan_at_start else ""))

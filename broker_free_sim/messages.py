@@ -9,6 +9,7 @@ one line here.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field, fields
 
 import numpy as np
@@ -35,11 +36,13 @@ class Int:
 
 @dataclass(frozen=True)
 class Real:
-    """A finite float; `bound`: |x| <= that limit; NaN allowed at generation 0 if `nan_at_start`."""
+    """A finite float; `bound`: |x| <= that limit; NaN allowed (for "none") if `nan`, or only
+    at generation 0 if `nan_at_start`."""
 
     nonneg: bool = False
     bound: str | None = None
     nan_at_start: bool = False
+    nan: bool = False
 
 
 @dataclass(frozen=True)
@@ -168,11 +171,13 @@ class Telemetry:
     robot: int = spec(ROBOT)
     tick: int = spec(COUNT)
     best_cost: np.ndarray = spec(Floats(("<=generations",), nonneg=True))  # global best after each generation
-    spread: np.ndarray = spec(Floats(("=best_cost",), nonneg=True))  # RMS particle distance from the mean
+    spread: np.ndarray = spec(Floats(("=best_cost",), nonneg=True, nan=True))  # RMS distance from the mean; NaN: no swarm
     compute_s: float = spec(Real(nonneg=True), time_split=True)
     wait_s: float = spec(Real(nonneg=True), default=0.0, time_split=True)
     publish_s: float = spec(Real(nonneg=True), default=0.0, time_split=True)
     decode_s: float = spec(Real(nonneg=True), default=0.0, time_split=True)
+    iterations: int = spec(COUNT, default=0)  # the solver's: generations (PSO) or L-BFGS-B iterations
+    grad_norm: float = spec(Real(nonneg=True, nan=True), default=math.nan)  # projected gradient at the solution
     sent: int = spec(COUNT, default=0)
     rejected: int = spec(COUNT, default=0)
     neighbours: np.ndarray = spec(Ints((None,), robot_ids=True), default_factory=_ints0)
@@ -197,7 +202,10 @@ class Metrics:
     what the team achieved. prediction_error, per directed link i -> j (j's neighbours in
     order, j in order): the mean distance over the horizon between the positions of i
     that j's plan was optimised against and those of i's own plan; NaN where j sent no
-    control or no longer predicted i. Both are the same in either runtime.
+    control or no longer predicted i. Both are the same in either runtime. The gaps (every
+    scenario gap_every ticks, NaN at the others): how far the plans followed are from the
+    joint optimum of the team cost and of the game's potential, and the Nash gap (see
+    agents/central.py GapMeter).
     """
 
     tick: int = spec(COUNT)
@@ -206,6 +214,9 @@ class Metrics:
     e_F: float = spec(Real(nonneg=True))
     closed_loop_cost: float = spec(Real(nonneg=True))
     prediction_error: np.ndarray = spec(Floats(("links",), nonneg=True, nan=True))
+    optimality_gap: float = spec(Real(nonneg=True, nan=True))  # NaN: not measured at this tick
+    potential_gap: float = spec(Real(nonneg=True, nan=True))
+    nash_gap: float = spec(Real(nonneg=True, nan=True))
     slot_error: np.ndarray = spec(Floats(("robots",), nonneg=True))  # distance of each robot from its slot
     reference: np.ndarray = spec(Pose())  # X_r at t
     poses: np.ndarray = spec(Floats(("robots", 3)))

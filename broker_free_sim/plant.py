@@ -6,6 +6,7 @@ it directly and the plant process wraps it in a transport.
 
 from __future__ import annotations
 
+import math
 from typing import Mapping
 
 import numpy as np
@@ -18,8 +19,10 @@ from broker_free_sim.scenario import Scenario
 
 
 class Plant:
-    def __init__(self, scenario: Scenario):
-        self.scenario = scenario
+    def __init__(self, scenario: Scenario, gaps=None):
+        """gaps: measure(tick, poses, plans) -> (optimality, potential, Nash gap), called every
+        scenario.gap_every ticks (agents.central.GapMeter, handed in by the runtime)."""
+        self.scenario, self.gaps = scenario, gaps
         self.poses = np.array(scenario.initial_poses, dtype=float)
         self.tick = 0
         m = scenario.robots
@@ -71,6 +74,9 @@ class Plant:
         fresh = {j: c for j, c in controls.items() if c.tick == self.tick}
         plans = np.array([fresh[j].plan if j in fresh else self.fallback_plan(j) for j in range(m)])
         closed_loop_cost, prediction_error = self.evaluate(poses, plans, fresh)
+        gaps = (math.nan,) * 3
+        if self.gaps is not None and sc.gap_every and self.tick % sc.gap_every == 0:
+            gaps = self.gaps.measure(self.tick, poses, plans)
         h = self.plan_len // 2
         inputs = plans[:, [0, h]]
         fell_back = np.array([j not in fresh for j in range(m)], np.int64)
@@ -78,7 +84,7 @@ class Plant:
             if j in fresh:
                 self.last_plan[j] = (self.tick, fresh[j].plan)
             self.poses[j] = model_step(self.poses[j], inputs[j, 0], inputs[j, 1], sc.dt)
-        record = Metrics(self.tick, self.t, e_t, e_f, closed_loop_cost, prediction_error, slots, ref, poses,
+        record = Metrics(self.tick, self.t, e_t, e_f, closed_loop_cost, prediction_error, *gaps, slots, ref, poses,
                          inputs, fell_back)
         self.fallback_ticks += fell_back
         self.tick += 1

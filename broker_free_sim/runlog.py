@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import csv
 import json
+import math
 import time
 from pathlib import Path
 
@@ -38,8 +39,9 @@ class RunLog:
     def add(self, metrics: Metrics) -> None:
         """The row of one tick's record (the plant's Metrics)."""
         per_robot = np.column_stack([metrics.poses, metrics.inputs]).ravel().tolist()
+        gaps = [None if math.isnan(g) else g for g in (metrics.optimality_gap, metrics.potential_gap, metrics.nash_gap)]
         row = [metrics.tick, metrics.t, metrics.e_T, metrics.e_F, metrics.closed_loop_cost,
-               _nanmean(metrics.prediction_error)] + per_robot
+               _nanmean(metrics.prediction_error), *gaps] + per_robot
         self.rows.append(row)
         self.link_errors.append(metrics.prediction_error)
         if self._writer is not None:
@@ -77,6 +79,16 @@ class RunLog:
         return {"initial": float(x[0]), "max": float(x.max()),
                 "mean_last_half": float(x[len(x) // 2:].mean()), "final": float(x[-1])}
 
+    def gap_stats(self, name: str) -> dict:
+        """{median, p95, max, median_after_3s} of a gap over the ticks that measured it (None: none did)."""
+        x, t = self.column(name), self.column("t")
+        have = ~np.isnan(x)
+        x, after = x[have], x[have & (t >= 3.0)]
+        if x.size == 0:
+            return {"median": None, "p95": None, "max": None, "median_after_3s": None, "measured": 0}
+        return {"median": float(np.median(x)), "p95": float(np.percentile(x, 95)), "max": float(x.max()),
+                "median_after_3s": float(np.median(after)) if after.size else None, "measured": int(x.size)}
+
     def link_prediction_errors(self) -> dict:
         """Per link "i->j": the mean over the ticks of its prediction error, in metres."""
         links = [(i, j) for j, nb in enumerate(self.scenario.neighbours) for i in nb]
@@ -84,7 +96,9 @@ class RunLog:
         return {f"{i}->{j}": _nanmean(errors[:, n]) for n, (i, j) in sorted(enumerate(links), key=lambda e: e[1])}
 
 
-TICK_COLUMNS = ("tick", "t", "e_T", "e_F", "closed_loop_cost", "prediction_error")
+TICK_COLUMNS = ("tick", "t", "e_T", "e_F", "closed_loop_cost", "prediction_error", "optimality_gap", "potential_gap",
+                "nash_gap")
+GAPS = TICK_COLUMNS[-3:]
 
 
 def _nanmean(x) -> float | None:
@@ -94,7 +108,7 @@ def _nanmean(x) -> float | None:
 
 
 def _csv_row(r) -> list:
-    return [r[0]] + ["nan" if x is None else repr(float(x)) for x in r[1:]]  # repr: an exact round trip
+    return [r[0]] + ["" if x is None else repr(float(x)) for x in r[1:]]  # repr: an exact round trip; "": none
 
 
 def percentiles_ms(seconds) -> dict:
@@ -115,11 +129,14 @@ def summary(log: RunLog, runtime: str, wall_time_s: float, step_times_s, **extra
         "wall_time_s": wall_time_s,
         "real_time_factor": simulated / wall_time_s if wall_time_s > 0 else None,
         "step_time_ms": percentiles_ms(step_times_s),
-        "exchange_every": sc.swarm.exchange_every,
+        "controller": sc.controller, "exchange_every": sc.swarm.exchange_every,
         "tracking_error": log.stats("e_T"), "formation_error": log.stats("e_F"),
         "closed_loop_cost": log.stats("closed_loop_cost"),
         "prediction_error": {**log.stats("prediction_error"), "links": log.link_prediction_errors()},
     }
+    if sc.gap_every:
+        out["gap_every"] = sc.gap_every
+        out.update({name: log.gap_stats(name) for name in GAPS})
     if not sc.network.faults.is_null:
         out["faults"] = sc.network.faults.to_dict()
     out.update(extra)

@@ -22,6 +22,7 @@ from broker_free_sim.validation import ScenarioError, Table, finite as _finite
 SCENARIO_DIR = Path(__file__).resolve().parent.parent / "scenarios"
 DEFAULT_SCENARIO = SCENARIO_DIR / "paper_triangle.toml"
 MODES = ("sync", "async", "realtime")
+CONTROLLERS = ("cpso", "central-pso", "central-opt")
 
 
 @dataclass(frozen=True)
@@ -87,6 +88,8 @@ class Scenario:
     network: Network = field(default_factory=Network)
     recording: Recording = field(default_factory=Recording)
     description: str = ""
+    controller: str = "cpso"  # the paper's CPSO, or a centralised baseline (in-process): central-pso, central-opt
+    gap_every: int = 0  # K: measure CPSO's optimality and Nash gaps every K ticks (0: never)
     formation_name: str = "explicit"
     graph_name: str = "explicit"
     source: dict = field(default_factory=dict, repr=False)  # the validated raw tables
@@ -196,6 +199,8 @@ def from_dict(raw: dict) -> Scenario:
     seed = top.number("seed", 0, lo=0, hi=2**63 - 1, integer=True)
     duration = top.number("duration", 60.0, lo=0.0, lo_open=True)
     dt = top.number("dt", 0.1, lo=0.0, lo_open=True)
+    controller = top.choice("controller", Scenario.controller, CONTROLLERS)
+    gap_every = top.number("gap_every", Scenario.gap_every, lo=0, hi=1_000_000, integer=True)
     rt = top.table("robots")
     count = rt.number("count", 3, lo=1, hi=256, integer=True)
     offsets, formation_name = _formation(top.table("formation"), count)
@@ -211,7 +216,8 @@ def from_dict(raw: dict) -> Scenario:
         arr.setflags(write=False)
     return Scenario(name=name, seed=seed, duration=duration, dt=dt, initial_poses=poses,
                     offsets=offsets, neighbours=neighbours, reference=ref, mpc=mpc, swarm=swarm,
-                    network=network, recording=recording, description=description, formation_name=formation_name,
+                    network=network, recording=recording, description=description, controller=controller,
+                    gap_every=gap_every, formation_name=formation_name,
                     graph_name=graph_name, source=raw)
 
 

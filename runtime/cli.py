@@ -13,7 +13,7 @@ from typing import Callable
 
 from broker_free_sim.faults import JITTER_DISTRIBUTIONS
 from broker_free_sim.formation import GRAPHS, PATTERNS
-from broker_free_sim.scenario import MODES, ScenarioError
+from broker_free_sim.scenario import CONTROLLERS, MODES, ScenarioError
 
 
 @dataclass(frozen=True)
@@ -46,6 +46,11 @@ FAULTS = "communication faults (robot-to-robot links; seeded, reproducible)"
 FAILURES = "agent failures and real time (distributed runtime)"
 FLAGS = (
     Flag("duration", "duration", "simulated seconds", metavar="S"),
+    Flag("controller", "controller", "cpso (the paper's, default), or a centralised baseline with the same cost: "
+         "central-pso (one swarm over the joint plan, CPSO's rollout budget), central-opt (exact joint minimum "
+         "by L-BFGS-B); the baselines run --inprocess", str, choices=CONTROLLERS),
+    Flag("gap-every", "gap_every", "every K ticks, measure how far the plans are from the joint optimum "
+         "(optimality gap) and from each robot's best response (Nash gap); 0: never (default)", int, "K"),
     Flag("seed", "seed", "run seed (every random draw derives from it)", int),
     Flag("particles", "swarm.particles", "particles per swarm", int, "N"),
     Flag("generations", "swarm.generations", "PSO generations per control step", int, "N"),

@@ -11,10 +11,15 @@ from __future__ import annotations
 import time
 from pathlib import Path
 
+import numpy as np
+
 from agents.agent import Agent, run_steps
+from agents.central import CentralController, GapMeter, JointProblem
+from agents.central import controls as central_controls
 from broker_free_sim.bus import LocalBus
 from broker_free_sim.exchange import Inbox, telemetry
 from broker_free_sim.faults import FailureSchedule, lag_generations, link_model
+from broker_free_sim.messages import Control, Telemetry
 from broker_free_sim.plant import Plant
 from broker_free_sim.runlog import RunLog, TelemetryLog, summary, write_outputs
 from broker_free_sim.scenario import Scenario
@@ -28,8 +33,9 @@ class InProcessRun:
             raise ValueError("realtime mode runs on the wall clock: use the distributed runtime")
         self.scenario = scenario
         self.bus = bus or LocalBus()
-        self.plant = Plant(scenario)
-        self.agents = [Agent(scenario, j) for j in range(scenario.robots)]
+        self.plant = Plant(scenario, GapMeter(scenario) if scenario.gap_every else None)
+        self.central = None if scenario.controller == "cpso" else CentralController(scenario, scenario.controller)
+        self.agents = [Agent(scenario, j) for j in range(scenario.robots)] if self.central is None else []
         self.log = RunLog(scenario, stream_to)
         self.step_times: list[float] = []
         self.sync = net.mode == "sync"
@@ -37,12 +43,15 @@ class InProcessRun:
         self.generation = 0  # of the last round
         self.inbox = [Inbox(j, a.neighbours, link_model(net.faults, scenario.seed),
                             lambda d: lag_generations(d, net.generation_time)) for j, a in enumerate(self.agents)]
+        if self.central is not None and (net.kill or net.restart or not net.faults.is_null):
+            raise ValueError(f"controller {scenario.controller}: one controller for all robots has no links and "
+                             "no agents to fail; faults, kills and restarts need the cpso controller")
         self.states: dict = {}
         self.controls: dict = {}
         for j, agent in enumerate(self.agents):
             for i in agent.neighbours:
                 self.bus.subscribe(f"best/{i}", self._offer_to(self.inbox[j]))
-            self.bus.subscribe(f"state/{j}", lambda s: self.states.__setitem__(s.robot, s))
+        self.bus.subscribe("state/*", lambda s: self.states.__setitem__(s.robot, s))
         self.bus.subscribe("control/*", lambda c: self.controls.__setitem__(c.robot, c))
         self.telemetry = TelemetryLog()
         self.bus.subscribe("telemetry/*", self.telemetry.add)
@@ -85,15 +94,30 @@ class InProcessRun:
         self.failures.run(k, plant.t, self.fail)
         for s in plant.states():
             bus.publish(s)
-        steps = {j: a.control_step(k, self.states[j].pose) for j, a in enumerate(self.agents) if self.active[j]}
-        for j, control in run_steps(steps, self.exchange).items():
-            bus.publish(control)
-            bus.publish(telemetry(self.agents[j].report(k), self.inbox[j]))
+        if self.central is not None:
+            self.central_step(k)
+        else:
+            steps = {j: a.control_step(k, self.states[j].pose) for j, a in enumerate(self.agents) if self.active[j]}
+            for j, control in run_steps(steps, self.exchange).items():
+                bus.publish(control)
+                bus.publish(telemetry(self.agents[j].report(k), self.inbox[j]))
         record = plant.advance(self.controls)
         bus.publish(record)
         self.log.add(record)
         self.step_times.append(time.perf_counter() - t0)
         return record
+
+    def central_step(self, k: int) -> None:
+        """A centralised baseline's step: one joint plan from every robot's state, a control
+        per robot, and per robot the solver's report."""
+        poses = np.array([self.states[j].pose for j in range(self.scenario.robots)])
+        plans, report = self.central.control_step(k, poses)
+        problem = JointProblem.from_scenario(self.scenario, k, poses)
+        for j, (v, omega, plan, cost, predictions) in enumerate(central_controls(problem, plans)):
+            self.bus.publish(Control(j, k, v, omega, plan, cost, predictions))
+            self.bus.publish(Telemetry(j, k, report["best_cost"], np.full(len(report["best_cost"]), np.nan),
+                                       report["compute_s"], iterations=report["iterations"],
+                                       grad_norm=report["grad_norm"]))
 
     def run(self, progress: Progress | None = None) -> None:
         while not self.plant.done:

@@ -11,6 +11,7 @@ from __future__ import annotations
 import time
 from pathlib import Path
 
+from agents.central import GapMeter
 from broker_free_sim.faults import FailureSchedule
 from broker_free_sim.messages import Control, Telemetry
 from broker_free_sim.plant import Plant
@@ -24,7 +25,7 @@ class PlantProcess:
         """supervisor: a Connection to the launcher, which carries out kills and restarts."""
         sc = node.scenario
         self.node, self.scenario = node, sc
-        self.plant = Plant(sc)
+        self.plant = Plant(sc, GapMeter(sc) if sc.gap_every else None)  # gaps: measured here, between ticks
         self.log = RunLog(sc, stream_to=out_dir / "metrics.csv")
         self.telemetry = TelemetryLog()
         self.controls: dict[int, Control] = {}

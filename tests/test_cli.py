@@ -35,7 +35,8 @@ def test_fault_flags_set_their_fields_in_scenario_units():
 
 
 def test_every_flag_sets_a_field_the_scenario_knows():
-    good = {"duration": "3", "seed": "4", "particles": "5", "generations": "6", "exchange-every": "3", "robots": "4",
+    good = {"duration": "3", "controller": "cpso", "gap-every": "7", "seed": "4", "particles": "5", "generations": "6",
+            "exchange-every": "3", "robots": "4",
             "formation": "line", "graph": "ring", "mode": "async", "exchange-timeout": "2", "control-timeout": "3",
             "delay": "1", "jitter": "1", "jitter-distribution": "normal", "drop": "0.2", "burst": ["0.1", "0.5"],
             "partition": "0|1@0-1", "kill": "1@2", "restart": "1@3", "speed": "2", "compute-budget": "0.05"}
@@ -43,8 +44,8 @@ def test_every_flag_sets_a_field_the_scenario_knows():
     argv = [x for name, v in good.items() for x in [f"--{name}", *([v] if isinstance(v, str) else v)]]
     sc = scenario.load(None, cli.overrides(parse(*argv)))
     net = sc.network
-    assert (sc.duration, sc.seed, sc.swarm.particles, sc.swarm.generations, sc.swarm.exchange_every,
-            sc.robots) == (3.0, 4, 5, 6, 3, 4)
+    assert (sc.duration, sc.controller, sc.gap_every, sc.seed, sc.swarm.particles, sc.swarm.generations,
+            sc.swarm.exchange_every, sc.robots) == (3.0, "cpso", 7, 4, 5, 6, 3, 4)
     assert (sc.formation_name, sc.graph_name, net.mode, net.exchange_timeout, net.control_timeout) == (
         "line", "ring", "async", 2.0, 3.0)
     assert net.faults.default == LinkParams(0.001, 0.001, "normal", 0.2, (0.1, 0.5))
@@ -70,6 +71,7 @@ def test_a_new_robot_count_drops_the_per_robot_lists():
     (["--kill", "1"], "network.kill[0]", "--kill"),
     (["--restart", "1@-2"], "network.restart[0]", "--restart"),
     (["--restart", "1@x"], "network.restart[0]", "--restart"),
+    (["--gap-every", "-1"], "gap_every", "--gap-every"),
 ])
 def test_a_bad_flag_exits_2_naming_its_field_and_the_flag(tmp_path, capsys, argv, field, flag):
     assert launch.main(["--inprocess", *argv, "--out", str(tmp_path / "out")]) == 2
@@ -84,3 +86,15 @@ def test_a_bad_field_in_the_file_names_no_flag(tmp_path, capsys):
     assert launch.main([str(bad), "--inprocess"]) == 2
     err = capsys.readouterr().err
     assert "'network.faults.drop'" in err and "set by" not in err
+
+
+@pytest.mark.parametrize("argv, says", [
+    (["--inprocess", "--controller", "central-magic"], "invalid choice: 'central-magic'"),
+    (["--controller", "central-opt"], "run it with --inprocess"),
+    (["--inprocess", "--controller", "central-pso", "--drop", "0.1"], "faults, --kill and --restart need"),
+])
+def test_a_controller_that_cannot_run_so_exits_2(tmp_path, capsys, argv, says):
+    with pytest.raises(SystemExit) as e:
+        launch.main([*argv, "--out", str(tmp_path / "out")])
+    assert e.value.code == 2 and says in capsys.readouterr().err
+    assert not (tmp_path / "out").exists()

@@ -34,12 +34,14 @@ class RunDirError(FileNotFoundError):
 
 
 def load_metrics(path: Path) -> dict[str, np.ndarray]:
-    """metrics.csv as one float array per column (empty arrays for a run with no ticks)."""
+    """metrics.csv as one float array per column (empty arrays for a run with no ticks; NaN
+    where a value is missing, as the gaps at the ticks that did not measure them)."""
     with open(path, newline="") as f:
         rows = list(csv.reader(f))
     if not rows:
         raise RunDirError(f"{path}: empty file, expected a header row (tick, t, e_T, e_F, x_0, ...)")
-    header, body = rows[0], np.array(rows[1:], dtype=float).reshape(-1, len(rows[0]))
+    header = rows[0]
+    body = np.array([[float(x) if x else np.nan for x in r] for r in rows[1:]], dtype=float).reshape(-1, len(header))
     missing = {"t", "e_T", "e_F"} - set(header)
     if missing:
         raise RunDirError(f"{path}: no column(s) {', '.join(sorted(missing))}")

@@ -1,0 +1,244 @@
+"""The centralised baselines (agents/central.py): costs, exact gradient, joint optimum, gaps, joint PSO."""
+
+import dataclasses
+import itertools
+import math
+
+import numpy as np
+import pytest
+
+from agents import central
+from broker_free_sim import scenario
+from broker_free_sim.cost import swarm_cost
+from broker_free_sim.model import rollout, shift_plan
+
+
+def paper_problem(tick=7, jitter=0.02, seed=0):
+    sc = scenario.load(None)
+    rng = np.random.default_rng(seed)
+    poses = np.asarray(sc.initial_poses, float) + rng.uniform(-jitter, jitter, (sc.robots, 3))
+    return sc, central.JointProblem.from_scenario(sc, tick, poses)
+
+
+def tiny_problem(Q=(0.5, 0.5, 0.2), v_max=0.5):
+    """2 robots, N = 3 (D = 4 each), the reference running away so that v_max can bind."""
+    ref = np.array([[0.3, 0.1, 0.2], [0.4, 0.15, 0.3], [0.55, 0.25, 0.5]])
+    return central.JointProblem(poses=[[0.0, 0.0, 0.0], [0.1, -0.1, 0.5]], ref=ref,
+                                offsets=[[0.0, 0.05], [0.0, -0.05]], neighbours=((1,), (0,)),
+                                P=[1.0, 1.0, 0.3], Q=Q, dt=0.5, v_max=v_max, omega_max=2.0)
+
+
+def random_plans(pr, rng, scale=0.5):
+    return rng.uniform(scale * pr.lo, scale * pr.hi).reshape(pr.robots, pr.plan_size)
+
+
+# ---------------------------------------------------------------- costs and gradient
+
+
+def test_from_scenario_builds_the_agents_reference():
+    sc, pr = paper_problem(tick=12)
+    t = 12 * sc.dt + np.arange(sc.mpc.horizon) * sc.mpc.prediction_dt
+    np.testing.assert_array_equal(pr.ref, sc.reference.poses(t))
+    assert pr.plan_size == 2 * (sc.mpc.horizon - 1) and pr.neighbours == sc.neighbours
+    np.testing.assert_array_equal(pr.lo, -pr.hi)
+
+
+@pytest.mark.parametrize("graph", ["complete", "ring"])
+def test_robot_costs_equal_the_agents_swarm_cost(graph):
+    sc = scenario.load(None, {"robots.count": 4, "graph.kind": graph})
+    rng = np.random.default_rng(1)
+    poses = np.asarray(sc.initial_poses, float) + rng.uniform(-0.05, 0.05, (4, 3))
+    pr = central.JointProblem.from_scenario(sc, 3, poses)
+    plans = random_plans(pr, rng, 0.3)
+    want = []
+    for j, nb in enumerate(pr.neighbours):
+        nb_states = [rollout(pr.poses[i], plans[i], pr.dt) for i in nb]
+        want.append(swarm_cost(pr.poses[j], plans[j][None], pr.dt, pr.ref, pr.offsets[j], pr.P, pr.Q,
+                               nb_states, pr.offsets[list(nb)])[0])
+    got = central.robot_costs(pr, plans)
+    np.testing.assert_allclose(got, want, rtol=1e-12)
+    assert central.team_cost(pr, plans) == pytest.approx(got.sum(), rel=1e-12)
+
+
+def test_potential_counts_each_edge_once():
+    _, pr = paper_problem()
+    plans = random_plans(pr, np.random.default_rng(2), 0.2)
+    err_track = central.robot_costs(dataclasses.replace(pr, Q=np.zeros(3)), plans).sum()
+    s, phi = central.team_cost(pr, plans), central.team_cost(pr, plans, potential=True)
+    assert phi - err_track == pytest.approx((s - err_track) / 2, rel=1e-12)
+
+
+@pytest.mark.parametrize("potential", [False, True])
+def test_gradient_equals_central_finite_differences(potential):
+    _, pr = paper_problem()
+    rng = np.random.default_rng(3)
+    for _ in range(3):
+        x = random_plans(pr, rng, 0.3).ravel()
+        f, g = central.team_cost_and_grad(pr, x, potential)
+        assert f == pytest.approx(central.team_cost(pr, x, potential))
+        h, fd = 1e-6, np.empty_like(x)
+        for i in range(x.size):
+            e = np.zeros_like(x)
+            e[i] = h
+            fd[i] = (central.team_cost(pr, x + e, potential) - central.team_cost(pr, x - e, potential)) / (2 * h)
+        np.testing.assert_allclose(g, fd, rtol=0, atol=1e-7 * np.abs(g).max())
+
+
+def test_batched_swarm_costs_equal_the_single_plan_cost():
+    _, pr = paper_problem()
+    xs = np.stack([random_plans(pr, np.random.default_rng(s), 0.5).ravel() for s in range(7)], axis=1)
+    for potential in (False, True):
+        got = central.joint_swarm_costs(pr, xs, potential)
+        want = [central.team_cost(pr, xs[:, p], potential) for p in range(xs.shape[1])]
+        np.testing.assert_allclose(got, want, rtol=1e-13)
+
+
+# ---------------------------------------------------------------- joint optimum
+
+
+def test_minimise_joint_finds_the_tiny_problems_global_minimum():
+    pr = tiny_problem()
+    rng = np.random.default_rng(4)
+    sol = central.minimise_joint(pr, central.default_starts(pr, None, rng, n_random=2))
+    assert sol.converged and sol.starts_tried == 3 and sol.grad_norm < 1e-6
+    assert np.all(sol.plans.ravel() >= pr.lo) and np.all(sol.plans.ravel() <= pr.hi)
+    assert np.isclose(np.abs(sol.plans[:, :2]).max(), pr.v_max)  # a speed bound is active
+    # No point of a 5^8 grid over the box does better ...
+    axes = [np.linspace(lo, hi, 5) for lo, hi in zip(pr.lo, pr.hi)]
+    grid = np.array(list(itertools.product(*axes))).T
+    assert central.joint_swarm_costs(pr, grid).min() >= sol.cost
+    # ... nor do many starts over the whole box.
+    many = central.minimise_joint(pr, [random_plans(pr, rng, 1.0) for _ in range(40)])
+    assert many.cost >= sol.cost * (1 - 1e-10)
+
+
+def test_default_starts_begin_with_the_shifted_previous_plan():
+    pr = tiny_problem()
+    prev = random_plans(pr, np.random.default_rng(5))
+    starts = central.default_starts(pr, prev, np.random.default_rng(0), n_random=3)
+    assert len(starts) == 5
+    np.testing.assert_array_equal(starts[0], [shift_plan(p) for p in prev])
+    np.testing.assert_array_equal(starts[1], 0.0)
+    again = central.default_starts(pr, prev, np.random.default_rng(0), n_random=3)
+    np.testing.assert_array_equal(starts[4], again[4])  # seeded
+
+
+def test_optimality_gap_is_zero_at_the_optimum_and_never_negative():
+    pr = tiny_problem()
+    sol = central.minimise_joint(pr, central.default_starts(pr, None, np.random.default_rng(6)))
+    assert abs(central.optimality_gap(pr, sol.plans, sol)) < 1e-9
+    worse = pr.clip(sol.plans - 0.05).reshape(2, 4)
+    assert central.optimality_gap(pr, worse, sol) > 1e-4
+    # A "solution" worse than the plans judged (stopped after one iteration): the gap is
+    # computed against a minimisation from the plans themselves, so it is ~0, not negative.
+    poor = central.minimise_joint(pr, [random_plans(pr, np.random.default_rng(7), 1.0)], maxiter=1)
+    assert poor.cost > sol.cost
+    gap = central.optimality_gap(pr, sol.plans, poor)
+    assert 0.0 <= gap < 1e-9
+
+
+# ---------------------------------------------------------------- best response and Nash gap
+
+
+def test_best_response_minimises_its_own_cost_only():
+    pr = tiny_problem()
+    plans = random_plans(pr, np.random.default_rng(8))
+    before = central.robot_costs(pr, plans)
+    u, jmin = central.best_response(pr, 0, plans)
+    after = plans.copy()
+    after[0] = u
+    costs = central.robot_costs(pr, after)
+    assert jmin == pytest.approx(costs[0], rel=1e-12) and jmin < before[0]
+    assert np.all(u >= pr.lo[:4]) and np.all(u <= pr.hi[:4])
+    # many starts for robot 0 alone do no better
+    best = min(central.best_response(pr, 0, plans, start=random_plans(pr, np.random.default_rng(s), 1.0)[0])[1]
+               for s in range(10))
+    assert best >= jmin * (1 - 1e-10)
+
+
+def test_nash_gap_vanishes_at_the_potentials_minimum_only():
+    pr = tiny_problem()
+    rng = np.random.default_rng(9)
+    phi = central.minimise_joint(pr, central.default_starts(pr, None, rng), potential=True)
+    assert central.nash_gap(pr, phi.plans) < 1e-8
+    s_opt = central.minimise_joint(pr, central.default_starts(pr, None, rng))
+    assert central.nash_gap(pr, s_opt.plans) > 1e-6  # the team optimum is no equilibrium
+    assert central.nash_gap(pr, pr.clip(phi.plans - 0.05).reshape(2, 4)) > 1e-4
+    with pytest.raises(ValueError, match="bounds"):
+        central.nash_gap(pr, phi.plans + 0.05)  # v beyond v_max
+    assert central.optimality_gap(pr, phi.plans, s_opt) > 1e-6  # ... and the equilibrium costs more
+
+
+# ---------------------------------------------------------------- centralised PSO
+
+
+def test_central_pso_step_keeps_the_cpso_budget_and_improves_on_its_warm_start(monkeypatch):
+    sc, pr = paper_problem()
+    swarm = dataclasses.replace(sc.swarm, particles=30, generations=15)
+    counted = []
+    real = central.joint_swarm_costs
+
+    def counting(problem, xs, potential=False):
+        counted.append(problem.robots * xs.shape[1])
+        return real(problem, xs, potential)
+
+    monkeypatch.setattr(central, "joint_swarm_costs", counting)
+    previous = random_plans(pr, np.random.default_rng(10), 0.05)
+    res = central.central_pso_step(pr, previous, np.random.default_rng(11), swarm)
+    assert len(counted) == swarm.generations  # one batched call per generation
+    assert sum(counted) == res.rollouts == pr.robots * swarm.particles * swarm.generations
+    warm_cost = central.team_cost(pr, central.shift_joint(previous))
+    assert res.history[0] <= warm_cost and res.cost < warm_cost
+    assert np.all(np.diff(res.history) <= 0) and res.cost == res.history[-1]
+    assert res.cost == pytest.approx(central.team_cost(pr, res.plans), rel=1e-12)
+    assert np.all(res.plans.ravel() >= pr.lo) and np.all(res.plans.ravel() <= pr.hi)
+    again = central.central_pso_step(pr, previous, np.random.default_rng(11), swarm)
+    np.testing.assert_array_equal(res.plans, again.plans)  # all randomness from the generator
+
+
+def test_gap_meter_gives_zero_for_the_optimum_and_positive_gaps_elsewhere():
+    """Each gap vanishes at its own optimum: the optimality gap at the team cost's, the
+    potential and Nash gaps at the potential's (a Nash equilibrium); S's optimum is not
+    quite an equilibrium (its Nash gap ~1e-5 here)."""
+    sc, pr = paper_problem(tick=12)
+    starts = central.default_starts(pr, None, np.random.default_rng(0))
+    optimum = central.minimise_joint(pr, starts).plans
+    assert central.GapMeter(sc).measure(12, pr.poses, optimum)[0] < 1e-9
+    equilibrium = central.minimise_joint(pr, starts, potential=True).plans
+    _, potential_gap, nash_gap = central.GapMeter(sc).measure(12, pr.poses, equilibrium)
+    assert potential_gap < 1e-9 and nash_gap < 1e-7
+    optimum = equilibrium
+    rng = np.random.default_rng(1)
+    perturbed = pr.clip(optimum + rng.normal(0, 0.05, optimum.shape)).reshape(optimum.shape)
+    gaps = central.GapMeter(sc).measure(12, pr.poses, perturbed)
+    assert all(g > 1e-3 for g in gaps)
+
+
+@pytest.mark.parametrize("kind", central.CONTROLLERS)
+def test_a_central_controller_runs_the_paper_scenario_with_the_usual_outputs(tmp_path, kind):
+    from runtime.inprocess import run_inprocess
+    from tests.proc_util import metrics
+    from tests.test_viz import png_size, temporal
+    sc = scenario.load(None, {"duration": 1.0, "controller": kind, "swarm.particles": 30, "swarm.generations": 30})
+    summary = run_inprocess(sc, tmp_path / kind, quiet=True, record=tmp_path / kind / "run.rrd")
+    assert summary["controller"] == kind and summary["ticks"] == 10 and summary["messages"]["sent"] == 0
+    cols = metrics(tmp_path / kind)
+    assert (cols["prediction_error"] == 0).all()  # each robot's plan is optimised against the others' own
+    assert png_size(tmp_path / kind / "trajectories.png") == (1200, 800)
+    assert len(temporal(tmp_path / kind / "run.rrd")["/metrics/e_F"]) > 0
+    cpso = run_inprocess(scenario.load(None, {"duration": 0.1}), tmp_path / "cpso", quiet=True, plots=False)
+    if kind == "central-opt":  # the exact joint minimum costs the team less than CPSO at the same first state
+        assert cols["closed_loop_cost"][0] < cpso["closed_loop_cost"]["initial"]
+
+
+def test_cpsos_gaps_are_small_after_3_s_and_the_same_in_both_runtimes(tmp_path):
+    """Measured (paper scenario, seed 0): median after 3 s 0.02-0.03 % for every gap."""
+    from tests.test_distributed import EXACT, inprocess, run_to_end
+    args = ["--duration", "5", "--gap-every", "5", *EXACT]
+    csv_text = inprocess(tmp_path, "i", *args)
+    s = __import__("json").loads((tmp_path / "i" / "summary.json").read_text())
+    for key in ("optimality_gap", "potential_gap", "nash_gap"):
+        assert s[key]["measured"] == 10 and s[key]["median_after_3s"] < 0.005, (key, s[key])
+    code, _, err = run_to_end(*args, "--quiet", "--no-record", "--out", tmp_path / "d")
+    assert code == 0, err
+    assert (tmp_path / "d" / "metrics.csv").read_text() == csv_text  # the plant process measures the same
