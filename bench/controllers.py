@@ -10,7 +10,7 @@ CPSO's optimality and Nash gaps over time (measured online, --gap-every).
 Per controller and scenario, the mean and the half-width of the 95 % confidence interval
 over the seeds (Student's t) of: e_T and e_F (means over the second half), the closed-loop
 cost (sum of J_j of the plans followed, mean over the second half), smoothness (rms change
-of v between ticks, over robots and ticks), and the median control-step time. OUT (--out,
+of v between ticks, over robots, second half), and the median control-step time. OUT (--out,
 default runs/controllers-<timestamp>/) gets controllers.csv (one row per run),
 controllers.md (the table), gaps.png (CPSO's gaps over time, median over seeds) and each
 run's folder.
@@ -57,7 +57,7 @@ def run_one(source: dict, out: str) -> dict:
     try:
         s = run_inprocess(scenario_mod.from_dict(source), Path(out), quiet=True, plots=False)
         cols = load_metrics(Path(out) / "metrics.csv")
-        v = np.column_stack([cols[f"v_{j}"] for j in range(s["robots"])])
+        v = np.column_stack([cols[f"v_{j}"] for j in range(s["robots"])])[len(cols["t"]) // 2:]  # 2nd half
         return {"status": "ok", "e_T": s["tracking_error"]["mean_last_half"],
                 "e_F": s["formation_error"]["mean_last_half"],
                 "closed_loop_cost": s["closed_loop_cost"]["mean_last_half"],

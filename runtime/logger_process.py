@@ -1,7 +1,8 @@
 """The Rerun logger as its own process: subscribe to what the recording draws (states,
 controls, telemetry, metrics; not the hundreds of best particles per tick), feed the
 Recorder, write one .rrd. It ends when the plant is gone (the run is over), after a
-short grace for the last messages, and closes the file on every path."""
+short grace for the last messages, and closes the file on every path. A robot whose
+agent goes is logged as lost only once the plant's next tick shows the run went on."""
 
 from __future__ import annotations
 
@@ -9,6 +10,7 @@ import json
 import time
 from pathlib import Path
 
+from broker_free_sim.messages import Metrics
 from runtime.node import Node
 from viz.recording import Recorder
 
@@ -17,13 +19,23 @@ def run_logger(scenario, run_id: str, listen, connect, ready_timeout: float, rec
                out_dir: Path, credentials=None) -> int:
     record.parent.mkdir(parents=True, exist_ok=True)
     recorder = Recorder(scenario, record, run_id)
+    lost: dict[str, int] = {}  # robots whose token went, and the tick then: a loss only if the run goes on
 
     def log(key, msg):
         recorder.log_message(msg)
+        if isinstance(msg, Metrics):
+            for name, tick in [(n, k) for n, k in lost.items() if msg.tick > k]:
+                recorder.warn(f"robot {name} lost at tick {tick}", tick)
+                del lost[name]
 
     def on_alive(name: str, alive: bool):
-        if name.isdigit():
-            recorder.warn(f"robot {name} {'joined' if alive else 'lost'}")
+        if not name.isdigit():
+            return
+        if alive:
+            if lost.pop(name, None) is not None or recorder.last_tick > 0:  # back, or late: not a start-up join
+                recorder.info(f"robot {name} joined at tick {recorder.last_tick}")
+        else:  # at the end of a run, or on Ctrl-C, every agent goes: no tick follows, no warning
+            lost[name] = recorder.last_tick
 
     try:
         with Node(scenario, run_id, listen, connect, credentials) as node:

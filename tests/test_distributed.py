@@ -163,6 +163,9 @@ def test_distributed_run_leaves_recording_and_figures(tmp_path):
     assert RrdReader(out / "run.rrd").blueprints()
     for name in ("trajectories.png", "errors.png"):  # their content: test_viz
         assert png_size(out / name) == (1200, 800)
+    levels = [(level[0], text[0]) for ch in series["/log"] for text, level in zip(
+        *(ch.to_record_batch().column(c).to_pylist() for c in ("TextLog:text", "TextLog:level")))]
+    assert levels and not [text for level, text in levels if level != "INFO"]  # a clean run: no warning, no "lost"
 
 
 def test_ctrl_c_on_a_recorded_run_leaves_a_valid_recording_and_no_process(tmp_path):

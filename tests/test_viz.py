@@ -91,25 +91,26 @@ def replay(sc, messages, path: Path, ticks: int, **kw) -> Recorder:
     return rec
 
 
-def test_recording_holds_world_series_and_a_row_per_tick(recorded):
+def test_recording_holds_both_views_series_and_a_row_per_tick(recorded):
     sc, path, messages = recorded
     series = temporal(path)
     m, ticks = sc.robots, sc.ticks
-    per_tick = (["metrics/e_T", "metrics/e_F", "world/reference/point", "world/formation/actual",
-                 "world/formation/desired"]
+    per_tick = (["metrics/e_T", "metrics/e_F", "metrics/log10_closed_loop_cost", "world/reference/point",
+                 "world/formation/actual", "world/formation/desired", "frame/polygon"]
                 + [f"metrics/slot_error/{j}" for j in range(m)]
-                + [f"world/{kind}/{j}" for j in range(m) for kind in ("robots", "plans")]
+                + [f"{view}/{kind}/{j}" for j in range(m) for view in ("world", "frame") for kind in ("robots", "plans")]
                 + [f"robots/{j}/{name}" for j in range(m)
-                   for name in ("cost", "spread", "compute_ms", "wait_ms", "messages/late", "messages/missed",
-                                "messages/rejected", "messages/dropped")])
+                   for name in ("log10_cost", "log10_spread", "compute_ms", "wait_ms", "rejected")]
+                + [f"links/{i}-{j}/{c}" for j in range(m) for i in sc.neighbours[j] for c in ("dropped", "late", "missed")])
     for entity in per_tick:
         assert index_values(series["/" + entity], "tick") == list(range(ticks)), entity
     assert index_values(series["/metrics/e_F"], "sim_time") == [round(k * sc.dt * 1e9) for k in range(ticks)]
     g = sc.swarm.generations
     for j in range(m):
-        assert index_values(series[f"/swarm/{j}/spread"], "generation") == list(range(ticks * g))
+        assert index_values(series[f"/swarm/{j}/log10_spread"], "generation") == list(range(ticks * g))
         with_endpoints = [t.tick for t in messages if type(t) is Telemetry and t.robot == j and len(t.endpoints)]
-        assert index_values(series.get(f"/world/swarm/{j}", []), "tick") == with_endpoints
+        for view in ("world", "frame"):
+            assert index_values(series.get(f"/{view}/swarm/{j}", []), "tick") == with_endpoints
     assert "log_time" not in {name for chunks in series.values() for ch in chunks for name in ch.timeline_names}
     (properties,) = [ch.to_record_batch() for ch in RrdReader(path).stream().to_chunks()
                      if ch.entity_path == "/__properties"]
@@ -117,6 +118,28 @@ def test_recording_holds_world_series_and_a_row_per_tick(recorded):
     assert "RecordingInfo:start_time" not in properties.schema.names  # no wall clock
     (recording,) = RrdReader(path).recordings()
     assert (recording.application_id, recording.recording_id) == ("formation-mpc", "test-run")
+
+
+def test_formation_frame_holds_positions_relative_to_the_reference(recorded):
+    sc, path, messages = recorded
+    series = temporal(path)
+    records = {msg.tick: msg for msg in messages if type(msg) is Metrics}
+    k = 9
+    ref = records[k].reference[:2]
+    (origin,) = value_at(series["/frame/robots/1"], k, "Arrows2D:origins")
+    assert np.allclose(origin, records[k].poses[1, :2] - ref, atol=1e-6)
+    (polygon,) = value_at(series["/frame/polygon"], k, "LineStrips2D:strips")
+    assert np.allclose(polygon, records[k].poses[[0, 1, 2, 0], :2] - ref, atol=1e-6)
+    (trail,) = value_at(series["/frame/robots/1"], k, "LineStrips2D:strips")  # relative to the reference of its time
+    assert np.allclose(trail, [records[t].poses[1, :2] - records[t].reference[:2] for t in range(k + 1)], atol=1e-6)
+    control = next(msg for msg in messages if type(msg) is Control and msg.robot == 2 and msg.tick == k)
+    horizon = sc.reference.poses(k * sc.dt + np.arange(sc.mpc.horizon) * sc.mpc.prediction_dt)[:, :2]
+    (plan,) = value_at(series["/frame/plans/2"], k, "LineStrips2D:strips")
+    assert np.allclose(plan, rollout(records[k].poses[2], control.plan, sc.mpc.prediction_dt)[:, :2] - horizon,
+                       atol=1e-5)
+    static = {ch.entity_path: ch for ch in RrdReader(path).stream().to_chunks() if ch.is_static}
+    slots = static["/frame/slots"].to_record_batch().column("Points2D:positions").to_pylist()[0]
+    assert np.allclose(slots, sc.offsets, atol=1e-6)
 
 
 def test_world_rows_hold_trails_headings_and_rolled_out_plans(recorded):
@@ -165,7 +188,7 @@ def test_plan_waits_for_its_pose_when_the_control_comes_first(tmp_path):
     series = temporal(tmp_path / "order.rrd")
     (strip,) = value_at(series["/world/plans/0"], 4, "LineStrips2D:strips")
     assert np.allclose(np.array(strip)[[0, -1]], [[2.0, 3.0], [2.0 + 9 * sc.mpc.prediction_dt, 3.0]], atol=1e-5)
-    assert "/world/plans/1" not in series and index_values(series["/robots/1/cost"], "tick") == [4]
+    assert "/world/plans/1" not in series and index_values(series["/robots/1/log10_cost"], "tick") == [4]
 
 
 def test_recording_logs_only_final_bests(recorded):
@@ -186,18 +209,61 @@ def test_recording_has_static_reference_text_log_and_blueprint(recorded):
     assert np.allclose(strips[0][0][0], start, atol=1e-6) and len(strips[0][0]) > sc.ticks
     texts = [t for ch in temporal(path)["/log"] for t in ch.to_record_batch().column("TextLog:text").to_pylist()]
     texts = [t[0] for t in texts]
-    assert any(t.startswith(f"scenario {sc.name}: 3 robots, swarm 20 particles") for t in texts)
+    assert any(t.startswith(f"scenario {sc.name}: 3 robots, cpso, swarm 20 particles") for t in texts)
     assert any(t.startswith("summary") and "closed by the fixture" in t for t in texts)
 
-    (blueprint,) = reader.blueprints()
-    views = []
-    for ch in reader.stream(store=blueprint).to_chunks():
-        rb = ch.to_record_batch()
-        if "ViewBlueprint:class_identifier" in rb.schema.names:
-            views += zip((c[0] for c in rb.column("ViewBlueprint:class_identifier").to_pylist()),
-                         (o[0] for o in rb.column("ViewBlueprint:space_origin").to_pylist()))
-    kinds = [k for k, _ in views]
-    assert ("2D", "world") in views and "TextLog" in kinds and kinds.count("TimeSeries") >= 4
+    views = final_views(path)
+    assert "formation (frame of the reference point)" in views and "world" in views and "log" in views
+    frame, world = views["formation (frame of the reference point)"], views["world"]
+    assert (frame["ViewBlueprint:class_identifier"], frame["ViewBlueprint:space_origin"]) == (["2D"], ["frame"])
+    half = frame["VisualBounds2D:range"][0]["x_range"][1]
+    assert 1.5 * np.linalg.norm(sc.offsets, axis=1).max() < half < 1.0  # the formation fills the view
+    x_range = world["VisualBounds2D:range"][0]["x_range"]
+    path_x = sc.reference.poses(np.linspace(0, sc.duration, 50))[:, 0]
+    assert x_range[0] < path_x.min() and path_x.max() < x_range[1]
+    errors = views["errors [m]"]["ScalarAxis:range"][0]  # fitted at close to the data after the first second
+    tail = [msg for msg in _messages_after(recorded, 1.0)]
+    assert errors[1] == pytest.approx(1.15 * max(max(m.e_T, m.e_F) for m in tail))
+    assert not any(name.endswith("(cumulative, per link)") for name in views)  # a clean run: no messages view
+    assert sum(v["ViewBlueprint:class_identifier"] == ["TimeSeries"] for v in views.values()) >= 8
+    panels = blueprint_properties(path)
+    assert panels["/selection_panel"]["PanelBlueprint:state"] == [2] == panels["/blueprint_panel"]["PanelBlueprint:state"]
+    assert panels["/time_panel"]["TimePanelBlueprint:play_state"] == [3]  # following: opens on the final state
+
+
+def _messages_after(recorded, t):
+    return [msg for msg in recorded[2] if type(msg) is Metrics and msg.t >= t]
+
+
+def blueprint_properties(path: Path) -> dict:
+    """The final layout's entities and their latest components (the blueprint sent last)."""
+    reader = RrdReader(path)
+    best, props = None, {}
+    for store in reader.blueprints():
+        entities, last = {}, None
+        for ch in reader.stream(store=store).to_chunks():
+            rb = ch.to_record_batch()
+            ids = [f.name for f in rb.schema if "RowId" in f.name]
+            if ids:
+                row_ids = rb.column(ids[0]).to_pylist()
+                last = max([last] + row_ids) if last is not None else max(row_ids)
+            entities.setdefault(ch.entity_path, {}).update(
+                {f.name: rb.column(f.name)[rb.num_rows - 1].as_py() for f in rb.schema if ":" in f.name})
+        if best is None or (last is not None and last > best):
+            best, props = last, entities
+    return props
+
+
+def final_views(path: Path) -> dict:
+    """The final layout's views by name, each with its own and its sub-entities' components."""
+    props = blueprint_properties(path)
+    views = {}
+    for entity, p in props.items():
+        if entity.startswith("/view/") and entity.count("/") == 2:
+            views[p["ViewBlueprint:display_name"][0]] = {k: v for sub, q in props.items()
+                                                        if sub == entity or sub.startswith(entity + "/")
+                                                        for k, v in q.items()}
+    return views
 
 
 def test_recording_closed_half_way_holds_ten_ticks(recorded, tmp_path):
@@ -212,6 +278,7 @@ def test_recording_closed_half_way_holds_ten_ticks(recorded, tmp_path):
     series = temporal(path)
     assert index_values(series["/metrics/e_F"], "tick") == list(range(10))
     assert index_values(series["/world/robots/2"], "tick") == list(range(10))
+    assert index_values(series["/frame/robots/2"], "tick") == list(range(10))
     assert RrdReader(path).blueprints()
     entries = [(text[0], level[0], tick) for ch in series["/log"] for text, level, tick in zip(
         *(ch.to_record_batch().column(c).to_pylist() for c in ("TextLog:text", "TextLog:level", "tick")))]
@@ -227,7 +294,7 @@ def test_flushed_recording_is_readable_before_close(recorded, tmp_path):
     try:
         series = temporal(path)  # the file has no footer yet
         assert index_values(series["/metrics/e_F"], "tick") == list(range(15))
-        assert index_values(series["/robots/1/cost"], "tick") == list(range(15))
+        assert index_values(series["/robots/1/log10_cost"], "tick") == list(range(15))
     finally:
         rec.close()
     assert index_values(temporal(path)["/metrics/e_F"], "tick") == list(range(17))
@@ -306,3 +373,15 @@ def test_plots_cli_remakes_figures_and_exits_2_on_a_bad_folder(tmp_path, capsys)
     assert plots.main([str(tmp_path)]) == 0
     assert all(png_size(p) == (1200, 800) for p in pngs)
     assert capsys.readouterr().out.split() == [str(p) for p in pngs]
+
+
+def test_a_lossy_run_shows_the_counters_that_moved(tmp_path):
+    sc = scenario.load(None, {**SHORT, "network.faults.drop": 0.3})
+    run_inprocess(sc, tmp_path, quiet=True, record=tmp_path / "run.rrd", plots=False)
+    views = final_views(tmp_path / "run.rrd")
+    assert "dropped (cumulative, per link)" in views and "missed (cumulative, per link)" in views
+    assert "late (cumulative, per link)" not in views  # sync mode: nothing came late
+    dropped = temporal(tmp_path / "run.rrd")["/links/1-0/dropped"]
+    summary = __import__("json").loads((tmp_path / "summary.json").read_text())
+    last = max(index_values(dropped, "tick"))
+    assert value_at(dropped, last, "Scalars:scalars") == [summary["messages"]["links"]["1->0"]["dropped"]]

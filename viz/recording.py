@@ -1,18 +1,32 @@
-"""Recorder: turns a run's messages into one Rerun `.rrd` file with a default blueprint.
+"""Recorder: turns a run's messages into one Rerun `.rrd` file with a default layout that
+shows what the run is about without a click.
 
-Every tick leaves one row per entity: the world (reference, robots with headings and
-trails, formation polygons, each robot's predicted plan) and the scalar series (errors,
-costs, spreads, timings, message counts), plus each robot's swarm convergence per
-generation on a `generation` timeline. Rows are buffered and sent with `send_columns`
-every `flush_ticks` ticks and at close, one call per entity and flush: Rerun's cost is
-per call (~50-100 us on a 2-core machine), so one `log` per entity and tick cost
-~1.4 ms a tick for 3 robots, buffering ~0.15 ms a tick plus ~5 ms a flush.
+Two 2D views: the formation's frame (large: positions relative to the moving reference
+point, so a 0.1 m triangle fills the view: desired slots, robots with headings and labels,
+the actual polygon, plans, short trails, swarm end points) and the world (reference path,
+robots, trails, plans; bounds that hold the path and every start pose). Time series on a
+scale where the steady state shows: costs, spreads and gaps as log10 series (they span
+decades); e_T and e_F linear, their axis fitted to the data after the first second when
+the file is closed; message counters as cumulative per-link totals, in a view present
+only when the run has faults or a counter moved. Timelines: `sim_time`, `tick` and, per
+generation, `generation`; no wall clock.
+
+Rows are buffered and sent with `send_columns` every `flush_ticks` ticks and at close,
+one call per entity and flush (Rerun's cost is per call: one `log` per entity and tick
+cost ~1.4 ms a tick for 3 robots, buffering ~0.15 ms plus ~5 ms a flush), so a file
+stopped early is readable up to its last flush. At close the final layout is sent and
+the file is compacted (`rerun rrd optimize`: ~10x fewer chunks, so a long run opens fast).
 The file is only ever written here: no viewer, no server.
 """
 
 from __future__ import annotations
 
 import json
+import math
+import os
+import subprocess
+import sys
+from collections import defaultdict
 from pathlib import Path
 
 import numpy as np
@@ -20,17 +34,18 @@ import pyarrow as pa
 import rerun as rr
 import rerun.blueprint as rrb
 
+from broker_free_sim.messages import LINK_COUNTS, Best, Control, Metrics, State, Telemetry
 from broker_free_sim.model import rollout
 from broker_free_sim.scenario import Scenario
-from broker_free_sim.messages import Best, Control, Metrics, State, Telemetry
 
 APPLICATION_ID = "formation-mpc"
 POSE_HISTORY = 64  # ticks of poses kept for controls that arrive after a later state
-MESSAGE_COUNTS = ("late", "missed", "rejected", "dropped", "max_age")  # max_age: oldest neighbour plan used, ticks
-TELEMETRY_SERIES = ("spread", "compute_ms", "wait_ms") + tuple(f"messages/{c}" for c in MESSAGE_COUNTS)
-# Rerun's 2D view draws y downwards and ignores view coordinates (rerun #1387): a static
-# mirror on each world subtree shows the plane the usual way up. Data stay in world units.
+FRAME_TRAIL = 20  # ticks of trail in the formation's frame: short, it shows the relative motion
+COUNTERS = tuple(c for c in LINK_COUNTS if c != "received")  # anomalies, summed per link over the run
+# Rerun's 2D view draws y downwards (rerun #1387): a static mirror on each subtree of the two
+# views shows the plane the usual way up. Data stay in metres; bounds are in the mirrored frame.
 WORLD_TREES = ("reference", "robots", "formation", "plans", "swarm")
+FRAME_TREES = ("slots", "robots", "polygon", "plans", "swarm", "reference")
 Y_UP = rr.Transform3D(scale=[1.0, -1.0, 1.0])
 # Descriptors and batch types for building columns directly: 3-4x cheaper than `Archetype.columns()`.
 SCALARS = rr.Scalars.descriptor_scalars()
@@ -47,54 +62,97 @@ def robot_colors(m: int) -> np.ndarray:
     return PALETTE[np.arange(m) % len(PALETTE)]
 
 
-def robot_series(m: int) -> dict[str, list[str]]:
-    """The per-robot scalar series, grouped as the blueprint shows them."""
-    return {
-        "cost": [f"robots/{j}/cost" for j in range(m)],
-        "spread": [f"robots/{j}/spread" for j in range(m)],
-        "timing [ms]": [f"robots/{j}/{name}" for j in range(m) for name in ("compute_ms", "wait_ms")],
-        "messages": [f"robots/{j}/messages/{name}" for j in range(m) for name in MESSAGE_COUNTS],
-        "swarm best cost": [f"swarm/{j}/best_cost" for j in range(m)],
-        "swarm spread": [f"swarm/{j}/spread" for j in range(m)],
-    }
+def lighter(color, f: float = 0.55) -> np.ndarray:
+    """A colour blended towards white: robot j's second series."""
+    c = np.asarray(color, float)
+    return (c + f * (255 - c)).astype(np.uint8)
 
 
-def series_name(path: str) -> str:
-    """Legend name of a per-robot series: `robots/2/messages/late` -> `late 2`."""
-    parts = path.split("/")
-    j = next(x for x in parts if x.isdigit())
-    return f"{parts[-1] if parts[-1] != j else parts[-2]} {j}".replace("_", " ")
+def links(scenario: Scenario) -> list[tuple[int, int]]:
+    """Directed links i -> j (i a neighbour of j), in a stable order."""
+    return [(i, j) for j, nb in enumerate(scenario.neighbours) for i in nb]
 
 
-def blueprint(m: int) -> rrb.Blueprint:
-    """World view large on the left over the text log; the time series grouped on the right."""
-    groups = robot_series(m)
+# ---------------------------------------------------------------- layout
 
-    def series(name, contents):
-        return rrb.TimeSeriesView(name=name, origin="/", contents=contents)
 
+def world_bounds(scenario: Scenario) -> tuple[list[float], list[float]]:
+    """x and y ranges holding the whole reference path and every start pose, padded."""
+    t = np.linspace(0.0, scenario.duration, 2000)
+    pts = np.vstack([scenario.reference.poses(t)[:, :2], np.asarray(scenario.initial_poses)[:, :2]])
+    lo, hi = pts.min(axis=0), pts.max(axis=0)
+    pad = 0.08 * max(hi - lo) + formation_radius(scenario)
+    return [lo[0] - pad, hi[0] + pad], [lo[1] - pad, hi[1] + pad]
+
+
+def formation_radius(scenario: Scenario) -> float:
+    return float(np.linalg.norm(np.asarray(scenario.offsets), axis=1).max(initial=0.0)) or 0.05
+
+
+def slot_spacing(scenario: Scenario) -> float:
+    """The smallest distance between two slots (the formation's radius for one robot)."""
+    p = np.asarray(scenario.offsets, float)
+    d = np.linalg.norm(p[:, None] - p[None], axis=-1)[~np.eye(len(p), dtype=bool)]
+    return float(d.min()) if d.size and d.min() > 0 else formation_radius(scenario)
+
+
+def frame_half_width(scenario: Scenario) -> float:
+    """Half the formation view's width: the formation and the robots' start offsets from
+    their slots, with a margin."""
+    start = scenario.reference.poses(0.0)[:2]
+    off_slot = np.linalg.norm(np.asarray(scenario.initial_poses)[:, :2] - (start + scenario.offsets), axis=1)
+    return 1.3 * (formation_radius(scenario) + float(off_slot.max(initial=0.0)))
+
+
+def _mirrored(x_range, y_range) -> rrb.VisualBounds2D:
+    """Bounds of a view whose subtrees carry the y mirror: y negated."""
+    return rrb.VisualBounds2D(x_range=list(x_range), y_range=[-y_range[1], -y_range[0]])
+
+
+def blueprint(scenario: Scenario, error_range=None, counters: list[str] | None = None) -> rrb.Blueprint:
+    """The default layout. At the start of a recording: without data-driven ranges, the
+    messages view only if the scenario has faults. At close: e_T/e_F's axis from the data
+    after the first second, and the counters that moved (a messages view if any did)."""
+    m = scenario.robots
+    half = frame_half_width(scenario)
+
+    def series(name, contents, **kw):
+        legend = rrb.PlotLegend(corner="RightTop", visible=not isinstance(contents, list) or len(contents) <= 8)
+        return rrb.TimeSeriesView(name=name, origin="/", contents=contents, plot_legend=legend, **kw)
+
+    frame = rrb.Spatial2DView(name="formation (frame of the reference point)", origin="frame",
+                              visual_bounds=_mirrored([-half, half], [-half, half]))
+    world = rrb.Spatial2DView(name="world", origin="world", visual_bounds=_mirrored(*world_bounds(scenario)))
+    log = rrb.TextLogView(name="log", origin="log")
+    errors = series("errors [m]", ["metrics/e_T", "metrics/e_F"],
+                    **({"axis_y": rrb.ScalarAxis(range=error_range, zoom_lock=False)} if error_range else {}))
+    team = [errors, series("slot errors [m]", "metrics/slot_error/**"),
+            series("log10 closed-loop cost", ["metrics/log10_closed_loop_cost"]),
+            series("prediction error [m]", ["metrics/prediction_error"])]
+    if scenario.gap_every:
+        team.append(series("log10 gaps [%]", "metrics/gaps/**"))
+    swarms = [series("log10 cost", [f"robots/{j}/log10_cost" for j in range(m)]),
+              series("log10 spread", [f"robots/{j}/log10_spread" for j in range(m)]),
+              series("log10 best cost per generation", [f"swarm/{j}/log10_best_cost" for j in range(m)]),
+              series("log10 spread per generation", [f"swarm/{j}/log10_spread" for j in range(m)])]
+    timing = series("time per control step [ms]", [f"robots/{j}/{name}" for j in range(m)
+                                                   for name in ("compute_ms", "wait_ms")])
+    right = [rrb.Tabs(*team, name="team"), rrb.Tabs(*swarms, name="robots"), timing]
+    if counters is None:
+        counters = [f"links/{i}-{j}/{c}" for i, j in links(scenario) for c in COUNTERS] \
+            if not scenario.network.faults.is_null else []
+    if counters:  # one tab per counter that moved; more than 8 series: names on hover, no legend
+        right.append(rrb.Tabs(*(series(f"{c} (cumulative, per link)", [p for p in counters if p.endswith(f"/{c}")])
+                                for c in COUNTERS + ("rejected",) if any(p.endswith(f"/{c}") for p in counters)),
+                              name="messages"))
     return rrb.Blueprint(
-        rrb.Horizontal(
-            rrb.Vertical(
-                rrb.Spatial2DView(name="world", origin="world"),
-                rrb.TextLogView(name="log", origin="log"),
-                row_shares=[5, 1],
-            ),
-            rrb.Vertical(
-                rrb.Tabs(series("errors", ["metrics/e_T", "metrics/e_F"]),
-                         series("closed-loop cost", ["metrics/closed_loop_cost"]),
-                         series("prediction error", ["metrics/prediction_error"]),
-                         series("slot errors", "metrics/slot_error/**"), name="metrics"),
-                rrb.Tabs(*(series(name, groups[name]) for name in ("cost", "spread", "swarm best cost",
-                                                                    "swarm spread")), name="cost / spread"),
-                series("timing [ms]", groups["timing [ms]"]),
-                series("messages", groups["messages"]),
-            ),
-            column_shares=[3, 2],
-        ),
-        rrb.TimePanel(timeline="sim_time"),
-        collapse_panels=False,
-    )
+        rrb.Horizontal(rrb.Vertical(frame, world, log, row_shares=[5, 2.6, 3.4]), rrb.Vertical(*right),
+                       column_shares=[3, 2]),
+        rrb.TimePanel(timeline="sim_time", state="collapsed", play_state="following"),  # opens on the final state
+        collapse_panels=True)  # blueprint and selection panels collapsed
+
+
+# ---------------------------------------------------------------- columns
 
 
 def _scalars(values: np.ndarray) -> list[rr.ComponentColumn]:
@@ -118,25 +176,30 @@ def _strips(strips) -> rr.ComponentColumn:
         pa.ListArray.from_arrays(offsets, points, type=STRIP_TYPE)))
 
 
+def _log10(x: float) -> float:
+    return math.log10(x) if x > 0 else math.nan  # NaN rows are left out
+
+
 class Recorder:
     """Writes one run's messages to `path` as a Rerun recording; call `close()` in a `finally`."""
 
-    def __init__(self, scenario: Scenario, path: Path, run_id: str, flush_ticks: int = 10):
+    def __init__(self, scenario: Scenario, path: Path, run_id: str, flush_ticks: int = 10, compact: bool = True):
         self.scenario, self.path, self.run_id = scenario, Path(path), run_id
-        self.flush_ticks = max(1, int(flush_ticks))
+        self.flush_ticks, self.compact = max(1, int(flush_ticks)), compact
         m = self.m = scenario.robots
         self.dt, self.generations = scenario.dt, scenario.swarm.generations
-        self.prediction_dt = scenario.mpc.prediction_dt
+        self.prediction_dt, self.horizon = scenario.mpc.prediction_dt, scenario.mpc.horizon
         self.offsets = np.asarray(scenario.offsets, dtype=float)
-        self.arrow_length = 0.6 * np.linalg.norm(self.offsets, axis=1).max(initial=0.0) or 0.05  # ~ formation size
+        self.arrow_length = 0.5 * slot_spacing(scenario)  # a heading arrow reaches half way to the next slot
         self.closing = np.arange(m + 1) % m  # robot order, back to the first: a closed polygon
+        self.links = links(scenario)
         self.closed = False
 
         self.path.parent.mkdir(parents=True, exist_ok=True)
         # No wall clock in the data: neither the log_time timeline nor the default start_time
         # property. (Chunk and row ids are time-based still, so files are never byte-identical.)
         self.rec = rr.RecordingStream(application_id=APPLICATION_ID, recording_id=run_id, send_properties=False)
-        self.rec.save(self.path, default_blueprint=blueprint(m))
+        self.rec.save(self.path, default_blueprint=blueprint(scenario))
         rr.set_log_time_enabled(False, recording=self.rec)
         self.rec.send_recording_name(f"{scenario.name} {run_id}")
 
@@ -152,23 +215,25 @@ class Recorder:
         self.pending: list[dict[int, Control]] = [{} for _ in range(m)]
         self.pose_at: list[dict[int, np.ndarray]] = [{} for _ in range(m)]  # recent poses by tick
         self.trail_len = scenario.recording.trail
-        self.trail = np.empty((max(2 * self.trail_len, 1), m, 2))
+        self.frame_trail_len = min(self.trail_len, FRAME_TRAIL)
+        self.trail = np.empty((max(2 * self.trail_len, 1), m, 2))  # world positions, and the reference's
+        self.ref_trail = np.empty((max(2 * self.trail_len, 1), 2))
         self.trail_n = 0
         self.fallback = np.zeros(m, bool)
-        self.metric_paths = ["metrics/e_T", "metrics/e_F", "metrics/closed_loop_cost", "metrics/prediction_error"] + [
-            f"metrics/slot_error/{j}" for j in range(m)]
-        # Rows kept until the next flush, one list per source: (tick, ...) tuples.
+        self.totals = {(i, j): dict.fromkeys(COUNTERS, 0) for i, j in self.links}  # per link, over the run
+        self.rejected = np.zeros(m, np.int64)
+        # Rows kept until the next flush: scalar series by entity, (tick, value); the rest per source.
+        self.scalar_rows: dict[str, list[tuple[int, float]]] = defaultdict(list)
+        self.errors_after_1s = 0.0  # the largest e_T or e_F after the first second: the axis at close
         self.world_rows: list[tuple] = []
-        self.cost_rows: list[list[tuple]] = [[] for _ in range(m)]
         self.plan_rows: list[list[tuple]] = [[] for _ in range(m)]
-        self.telemetry_rows: list[list[tuple]] = [[] for _ in range(m)]
         self.generation_rows: list[list[tuple]] = [[] for _ in range(m)]
         self.indexes: dict[bytes, list[rr.TimeColumn]] = {}  # time columns by ticks, within one flush
         self._log_static()
         sw = scenario.swarm
-        self.info(f"scenario {scenario.name}: {m} robots, swarm {sw.particles} particles x {sw.generations} "
-                  f"generations, seed {scenario.seed}, mode {scenario.network.mode}, duration {scenario.duration:g} s, "
-                  f"dt {scenario.dt:g} s, run {run_id}", tick=0)
+        self.info(f"scenario {scenario.name}: {m} robots, {scenario.controller}, swarm {sw.particles} particles x "
+                  f"{sw.generations} generations, seed {scenario.seed}, mode {scenario.network.mode}, duration "
+                  f"{scenario.duration:g} s, dt {scenario.dt:g} s, run {run_id}", tick=0)
 
     # -- public interface -------------------------------------------------------
     def log_message(self, msg) -> None:
@@ -194,17 +259,31 @@ class Recorder:
         self.rec.flush()
 
     def close(self, summary: dict | None = None) -> None:
-        """Flush, log the summary, write the file's footer. Safe to call twice and from `finally`."""
+        """Flush, log the summary, send the final layout, write the file's footer, compact
+        the file. Safe to call twice and from `finally`."""
         if self.closed:
             return
         try:
             self._send_rows()
             if summary is not None:
                 self.info("summary\n" + json.dumps(summary, indent=2, default=str), tick=self.last_tick)
+            self.rec.send_blueprint(self.final_blueprint(), make_active=True, make_default=True)
             self.rec.flush()
         finally:
             self.closed = True
             self.rec.disconnect()
+        if self.compact:
+            self._compact()
+
+    def final_blueprint(self) -> rrb.Blueprint:
+        """The layout with what the data showed: e_T/e_F's range after the first second, and
+        the message counters that moved."""
+        top = self.errors_after_1s
+        moved = [f"links/{i}-{j}/{c}" for (i, j), totals in self.totals.items() for c, n in totals.items() if n]
+        moved += [f"robots/{j}/rejected" for j in range(self.m) if self.rejected[j]]
+        if not self.scenario.network.faults.is_null and not moved:  # faults but nothing counted: show the zeros
+            moved = [f"links/{i}-{j}/{c}" for i, j in self.links for c in COUNTERS]
+        return blueprint(self.scenario, error_range=(0.0, 1.15 * top) if top > 0 else None, counters=moved)
 
     def __enter__(self) -> "Recorder":
         return self
@@ -223,7 +302,7 @@ class Recorder:
             self._see(b.tick)
 
     def _on_control(self, c: Control) -> None:
-        self.cost_rows[c.robot].append((c.tick, c.cost))
+        self.scalar_rows[f"robots/{c.robot}/log10_cost"].append((c.tick, _log10(c.cost)))
         pose = self.pose_at[c.robot].get(c.tick)
         if pose is not None:
             self._add_plan(c, pose)
@@ -233,15 +312,28 @@ class Recorder:
 
     def _on_telemetry(self, t: Telemetry) -> None:
         j, k = t.robot, t.tick
-        spread = float(t.spread[-1]) if len(t.spread) else np.nan
-        self.telemetry_rows[j].append((k, spread, 1e3 * t.compute_s, 1e3 * t.wait_s, int(np.sum(t.late)),
-                                       int(np.sum(t.missed)), t.rejected, int(np.sum(t.dropped)),
-                                       int(np.max(t.age, initial=0))))
+        rows = self.scalar_rows
+        if len(t.spread):
+            rows[f"robots/{j}/log10_spread"].append((k, _log10(float(t.spread[-1]))))
+        rows[f"robots/{j}/compute_ms"].append((k, 1e3 * t.compute_s))
+        rows[f"robots/{j}/wait_ms"].append((k, 1e3 * t.wait_s))
+        for n, sender in enumerate(t.neighbours.tolist()):
+            totals = self.totals.get((sender, j))
+            if totals is None:
+                continue
+            for c in COUNTERS:
+                totals[c] += int(getattr(t, c)[n])
+                rows[f"links/{sender}-{j}/{c}"].append((k, totals[c]))
+        self.rejected[j] += t.rejected
+        rows[f"robots/{j}/rejected"].append((k, int(self.rejected[j])))
         if len(t.best_cost):
             self.generation_rows[j].append((k, np.asarray(t.best_cost, float), np.asarray(t.spread, float)))
         if len(t.endpoints):  # every particles_every ticks only: logged at once
             self._set_time(k)
-            self.rec.log(f"world/swarm/{j}", rr.Points2D.from_fields(positions=np.asarray(t.endpoints)[:, :2]))
+            ends = np.asarray(t.endpoints)[:, :2]
+            self.rec.log(f"world/swarm/{j}", rr.Points2D.from_fields(positions=ends))
+            ref_end = self.scenario.reference.poses(k * self.dt + (self.horizon - 1) * self.prediction_dt)[:2]
+            self.rec.log(f"frame/swarm/{j}", rr.Points2D.from_fields(positions=ends - ref_end))
         self._see(k)
 
     def _on_metrics(self, mt: Metrics) -> None:
@@ -250,13 +342,22 @@ class Recorder:
             self._set_pose(j, k, mt.poses[j])
         self._warn_fallbacks(k, np.asarray(mt.fallback, bool))
         p = self.poses
-        xy = p[:, :2].copy()
+        xy, ref = p[:, :2].copy(), np.asarray(mt.reference, float)[:2]
         heading = self.arrow_length * np.column_stack([np.cos(p[:, 2]), np.sin(p[:, 2])])
-        trail = self._push_trail(xy)
-        errors = mt.prediction_error[~np.isnan(mt.prediction_error)]  # links with a prediction
-        team = [mt.closed_loop_cost, errors.mean() if errors.size else np.nan]
-        self.world_rows.append((k, [mt.e_T, mt.e_F, *team, *np.asarray(mt.slot_error, float)], xy, heading,
-                                np.asarray(mt.reference, float)[:2], trail))
+        trail, frame_trail = self._push_trail(xy, ref)
+        self.world_rows.append((k, xy, heading, ref, trail, frame_trail))
+        rows = self.scalar_rows
+        for name, value in (("e_T", mt.e_T), ("e_F", mt.e_F), ("prediction_error", _nanmean(mt.prediction_error)),
+                            ("log10_closed_loop_cost", _log10(mt.closed_loop_cost))):
+            rows[f"metrics/{name}"].append((k, value))
+        for j, e in enumerate(np.asarray(mt.slot_error, float).tolist()):
+            rows[f"metrics/slot_error/{j}"].append((k, e))
+        for name in ("optimality", "potential", "nash"):
+            gap = getattr(mt, f"{name}_gap")
+            if not math.isnan(gap):
+                rows[f"metrics/gaps/{name}"].append((k, _log10(100.0 * gap)))
+        if mt.t >= 1.0:
+            self.errors_after_1s = max(self.errors_after_1s, mt.e_T, mt.e_F)
         self._see(k)
         if k + 1 >= self.next_flush:  # the metrics close a tick: ticks < k + 1 are complete
             self.flush()
@@ -264,35 +365,65 @@ class Recorder:
 
     # -- sending ------------------------------------------------------------------
     def _log_static(self) -> None:
-        """Reference path, colours, labels and series styles: logged once, static."""
+        """Reference path, desired slots, colours, labels and series styles: logged once, static."""
         sc, rec, m = self.scenario, self.rec, self.m
         colors = robot_colors(m)
         for tree in WORLD_TREES:
             rec.log(f"world/{tree}", Y_UP, static=True)
+        for tree in FRAME_TREES:
+            rec.log(f"frame/{tree}", Y_UP, static=True)
         t = np.linspace(0.0, sc.duration, max(2, min(sc.ticks + 1, 5000)))
         rec.log("world/reference/path", rr.LineStrips2D([sc.reference.poses(t)[:, :2]], colors=[[90, 90, 90]],
                                                         radii=rr.Radius.ui_points(1.0)), static=True)
         rec.log("world/reference/point", rr.Points2D.from_fields(colors=[[0, 0, 0]], radii=rr.Radius.ui_points(5.0)),
                 static=True)
-        rec.log("world/formation/actual", rr.LineStrips2D.from_fields(colors=[[40, 40, 40]],
-                                                                      radii=rr.Radius.ui_points(1.5)), static=True)
+        rec.log("frame/reference", rr.Points2D([[0.0, 0.0]], colors=[[0, 0, 0]], radii=rr.Radius.ui_points(4.0),
+                                               labels=["reference"]), static=True)
+        rec.log("frame/slots", rr.Points2D(self.offsets, colors=colors, radii=rr.Radius.ui_points(8.0),
+                                           labels=[f"slot {j}" for j in range(m)], show_labels=False), static=True)
+        rec.log("frame/slots/polygon", rr.LineStrips2D([self.offsets[self.closing]], colors=[[170, 170, 170]],
+                                                       radii=rr.Radius.ui_points(1.5)), static=True)
+        for path in ("world/formation/actual", "frame/polygon"):
+            rec.log(path, rr.LineStrips2D.from_fields(colors=[[40, 40, 40]], radii=rr.Radius.ui_points(1.5)), static=True)
         rec.log("world/formation/desired", rr.LineStrips2D.from_fields(colors=[[160, 160, 160]],
                                                                        radii=rr.Radius.ui_points(1.0)), static=True)
         for j in range(m):
             c = [colors[j]]
-            rec.log(f"world/robots/{j}", rr.Points2D.from_fields(colors=c, labels=[str(j)], radii=rr.Radius.ui_points(5.0)),
+            rec.log(f"world/robots/{j}", rr.Points2D.from_fields(colors=c, radii=rr.Radius.ui_points(4.0)),
                     rr.Arrows2D.from_fields(colors=c, radii=rr.Radius.ui_points(1.5)),
                     rr.LineStrips2D.from_fields(colors=c, radii=rr.Radius.ui_points(1.0)), static=True)
-            rec.log(f"world/plans/{j}", rr.LineStrips2D.from_fields(colors=c, radii=rr.Radius.ui_points(1.0)), static=True)
-            rec.log(f"world/swarm/{j}", rr.Points2D.from_fields(colors=c, radii=rr.Radius.ui_points(1.5)), static=True)
-            for path in [f"metrics/slot_error/{j}"] + [p for group in robot_series(m).values()
-                                                       for p in group if p.split("/")[1] == str(j)]:
-                rec.log(path, rr.SeriesLines(colors=c, names=series_name(path)), static=True)
-        rec.log("metrics/e_T", rr.SeriesLines(colors=[[31, 119, 180]], names="e_T"), static=True)
-        rec.log("metrics/e_F", rr.SeriesLines(colors=[[214, 39, 40]], names="e_F"), static=True)
-        rec.log("metrics/closed_loop_cost", rr.SeriesLines(colors=[[44, 160, 44]], names="closed-loop cost"), static=True)
-        rec.log("metrics/prediction_error", rr.SeriesLines(colors=[[148, 103, 189]], names="prediction error [m]"),
-                static=True)
+            rec.log(f"frame/robots/{j}", rr.Points2D.from_fields(colors=c, labels=[f"robot {j}"],
+                                                                 radii=rr.Radius.ui_points(6.0)),
+                    rr.Arrows2D.from_fields(colors=c, radii=rr.Radius.ui_points(2.0)),
+                    rr.LineStrips2D.from_fields(colors=[lighter(colors[j], 0.4)], radii=rr.Radius.ui_points(1.0)),
+                    static=True)
+            for tree in ("world", "frame"):
+                rec.log(f"{tree}/plans/{j}", rr.LineStrips2D.from_fields(colors=c, radii=rr.Radius.ui_points(1.0)),
+                        static=True)
+                rec.log(f"{tree}/swarm/{j}", rr.Points2D.from_fields(colors=[lighter(colors[j], 0.3)],
+                                                                     radii=rr.Radius.ui_points(1.5)), static=True)
+            styles = {f"metrics/slot_error/{j}": (c, f"robot {j}", 1.5),
+                      f"robots/{j}/log10_cost": (c, f"robot {j}", 1.5),
+                      f"robots/{j}/log10_spread": (c, f"robot {j}", 1.5),
+                      f"swarm/{j}/log10_best_cost": (c, f"robot {j}", 1.0),
+                      f"swarm/{j}/log10_spread": (c, f"robot {j}", 1.0),
+                      f"robots/{j}/compute_ms": (c, f"robot {j} compute", 2.0),
+                      f"robots/{j}/wait_ms": ([lighter(colors[j])], f"robot {j} wait", 1.0),
+                      f"robots/{j}/rejected": (c, f"robot {j} rejected", 1.5)}
+            for path, (color, name, width) in styles.items():
+                rec.log(path, rr.SeriesLines(colors=color, names=name, widths=width), static=True)
+        for i, j in self.links:  # a link in its receiver's colour, lighter for each further sender
+            shade = lighter(colors[j], 0.45 * sc.neighbours[j].index(i) / max(1, len(sc.neighbours[j]) - 1))
+            for c in COUNTERS:
+                rec.log(f"links/{i}-{j}/{c}", rr.SeriesLines(colors=[shade], names=f"{i}→{j} {c}", widths=1.5),
+                        static=True)
+        for path, color, name in (("metrics/e_T", [31, 119, 180], "e_T"), ("metrics/e_F", [214, 39, 40], "e_F"),
+                                  ("metrics/log10_closed_loop_cost", [44, 160, 44], "closed-loop cost"),
+                                  ("metrics/prediction_error", [148, 103, 189], "prediction error"),
+                                  ("metrics/gaps/optimality", [31, 119, 180], "optimality gap"),
+                                  ("metrics/gaps/potential", [44, 160, 44], "potential gap"),
+                                  ("metrics/gaps/nash", [214, 39, 40], "Nash gap")):
+            rec.log(path, rr.SeriesLines(colors=[color], names=name, widths=1.5), static=True)
 
     def _index(self, ticks) -> list[rr.TimeColumn]:
         """The tick and sim_time columns of rows at these ticks; shared by the series of one flush."""
@@ -307,39 +438,39 @@ class Recorder:
         """Every buffered row, one `send_columns` call per entity."""
         send = self.rec.send_columns
         self.indexes.clear()
+        rows, self.scalar_rows = self.scalar_rows, defaultdict(list)
+        for path, series in rows.items():
+            ticks, values = np.array(series, dtype=float).T
+            keep = np.isfinite(values)  # a NaN (no prediction, a zero cost's log) is a gap, not a row
+            if keep.any():
+                send(path, indexes=self._index(ticks[keep]), columns=_scalars(values[keep]))
         if self.world_rows:
-            rows, self.world_rows = self.world_rows, []
-            ticks, scalars, xy, heading, ref, trails = zip(*rows)
+            world, self.world_rows = self.world_rows, []
+            ticks, xy, heading, ref, trails, frame_trails = zip(*world)
             index = self._index(ticks)
-            scalars, xy, heading, ref = np.array(scalars), np.stack(xy), np.stack(heading), np.stack(ref)
-            for i, path in enumerate(self.metric_paths):
-                send(path, indexes=index, columns=_scalars(scalars[:, i]))
+            xy, heading, ref = np.stack(xy), np.stack(heading), np.stack(ref)
+            rel = xy - ref[:, None, :]
             for j in range(self.m):
-                points = rr.components.Position2DBatch(xy[:, j])
-                columns = [rr.ComponentColumn(POSITIONS, points), rr.ComponentColumn(ORIGINS, points),
-                           rr.ComponentColumn(VECTORS, rr.components.Vector2DBatch(heading[:, j]))]
-                if self.trail_len:
-                    columns.append(_strips([trail[:, j] for trail in trails]))
-                send(f"world/robots/{j}", indexes=index, columns=columns)
+                for tree, pos, trail in (("world", xy, trails), ("frame", rel, frame_trails)):
+                    points = rr.components.Position2DBatch(pos[:, j])
+                    columns = [rr.ComponentColumn(POSITIONS, points), rr.ComponentColumn(ORIGINS, points),
+                               rr.ComponentColumn(VECTORS, rr.components.Vector2DBatch(heading[:, j]))]
+                    if trail[0] is not None:
+                        columns.append(_strips([tr[:, j] for tr in trail]))
+                    send(f"{tree}/robots/{j}", indexes=index, columns=columns)
             send("world/reference/point", indexes=index,
                  columns=[rr.ComponentColumn(POSITIONS, rr.components.Position2DBatch(ref))])
             send("world/formation/actual", indexes=index, columns=[_strips(xy[:, self.closing])])
+            send("frame/polygon", indexes=index, columns=[_strips(rel[:, self.closing])])
             desired = (ref[:, None, :] + self.offsets)[:, self.closing]
             send("world/formation/desired", indexes=index, columns=[_strips(desired)])
         for j in range(self.m):
-            if self.cost_rows[j]:
-                ticks, cost = zip(*self.cost_rows[j])
-                self.cost_rows[j] = []
-                send(f"robots/{j}/cost", indexes=self._index(ticks), columns=_scalars(np.array(cost)))
             if self.plan_rows[j]:
-                ticks, states = zip(*self.plan_rows[j])
+                ticks, states, frame_states = zip(*self.plan_rows[j])
                 self.plan_rows[j] = []
-                send(f"world/plans/{j}", indexes=self._index(ticks), columns=[_strips(np.stack(states))])
-            if self.telemetry_rows[j]:
-                rows, self.telemetry_rows[j] = np.array(self.telemetry_rows[j], dtype=float), []
-                index = self._index(rows[:, 0])
-                for i, name in enumerate(TELEMETRY_SERIES, start=1):
-                    send(f"robots/{j}/{name}", indexes=index, columns=_scalars(rows[:, i]))
+                index = self._index(ticks)
+                send(f"world/plans/{j}", indexes=index, columns=[_strips(np.stack(states))])
+                send(f"frame/plans/{j}", indexes=index, columns=[_strips(np.stack(frame_states))])
             if self.generation_rows[j]:
                 self._send_generations(j)
 
@@ -351,10 +482,16 @@ class Recorder:
         start = np.cumsum(lengths) - lengths
         ticks = np.repeat(np.asarray(ticks, np.int64), lengths)
         within = np.arange(lengths.sum()) - np.repeat(start, lengths)  # generation l - 1 within its tick
-        index = [rr.TimeColumn("generation", sequence=ticks * g + within),
-                 rr.TimeColumn("sim_time", duration=(ticks + within / g) * self.dt)]
-        self.rec.send_columns(f"swarm/{j}/best_cost", indexes=index, columns=_scalars(np.concatenate(costs)))
-        self.rec.send_columns(f"swarm/{j}/spread", indexes=index, columns=_scalars(np.concatenate(spreads)))
+        generation = ticks * g + within
+        seconds = (ticks + within / g) * self.dt
+        for name, values in (("log10_best_cost", np.concatenate(costs)), ("log10_spread", np.concatenate(spreads))):
+            with np.errstate(divide="ignore", invalid="ignore"):
+                logs = np.log10(values)
+            keep = np.isfinite(logs)
+            if keep.any():
+                self.rec.send_columns(f"swarm/{j}/{name}", indexes=[
+                    rr.TimeColumn("generation", sequence=generation[keep]),
+                    rr.TimeColumn("sim_time", duration=seconds[keep])], columns=_scalars(logs[keep]))
 
     def _text(self, text: str, level, tick: int | None) -> None:
         if self.closed:
@@ -362,6 +499,19 @@ class Recorder:
         # Every entry gets a tick: an entry without one would be static and replace the last.
         self._set_time(self.last_tick if tick is None else tick)
         self.rec.log("log", rr.TextLog(text, level=level))
+
+    def _compact(self) -> None:
+        """Rewrite the file with Rerun's optimizer (fewer, larger chunks), atomically: a failure
+        leaves the file as written."""
+        tmp = self.path.with_name(self.path.name + ".compacting")
+        try:
+            subprocess.run([sys.executable, "-m", "rerun", "rrd", "optimize", str(self.path), "-o", str(tmp)],
+                           check=True, capture_output=True, timeout=300)
+            os.replace(tmp, self.path)
+        except (OSError, subprocess.SubprocessError) as e:
+            tmp.unlink(missing_ok=True)
+            print(f"warning: could not compact {self.path} ({e}); it is complete, only slower to open",
+                  file=sys.stderr)
 
     # -- bookkeeping -------------------------------------------------------------
     def _set_time(self, k: int) -> None:
@@ -392,21 +542,28 @@ class Recorder:
         self.pose_tick[j] = k
 
     def _add_plan(self, c: Control, pose) -> None:
-        """The predicted positions of the robot's plan, rolled out from its pose at that tick."""
-        states = rollout(pose, c.plan, self.prediction_dt)
-        self.plan_rows[c.robot].append((c.tick, states[:, :2]))
+        """The predicted positions of the robot's plan, rolled out from its pose at that tick;
+        in the frame, each relative to the reference point at its own time."""
+        states = rollout(pose, c.plan, self.prediction_dt)[:, :2]
+        ref = self.scenario.reference.poses(c.tick * self.dt + np.arange(self.horizon) * self.prediction_dt)[:, :2]
+        self.plan_rows[c.robot].append((c.tick, states, states - ref))
 
-    def _push_trail(self, xy: np.ndarray) -> np.ndarray | None:
-        """Append this tick's positions; a copy of the last `trail` of them, (n, M, 2), or None."""
+    def _push_trail(self, xy: np.ndarray, ref: np.ndarray):
+        """Append this tick's positions; copies of the last `trail` of them (n, M, 2) in the
+        world, and of the last few relative to the reference of their time (None: no trail)."""
         if self.trail_len == 0:
-            return None
+            return None, None
         if self.trail_n == len(self.trail):  # full: keep the newest trail_len - 1, then append
             keep = self.trail_len - 1
             self.trail[:keep] = self.trail[self.trail_n - keep:self.trail_n]
+            self.ref_trail[:keep] = self.ref_trail[self.trail_n - keep:self.trail_n]
             self.trail_n = keep
-        self.trail[self.trail_n] = xy
+        self.trail[self.trail_n], self.ref_trail[self.trail_n] = xy, ref
         self.trail_n += 1
-        return self.trail[max(0, self.trail_n - self.trail_len):self.trail_n].copy()
+        world = self.trail[max(0, self.trail_n - self.trail_len):self.trail_n].copy()
+        n = self.trail_n
+        near = slice(max(0, n - self.frame_trail_len), n)
+        return world, self.trail[near] - self.ref_trail[near][:, None, :]
 
     def _warn_fallbacks(self, k: int, fell_back: np.ndarray) -> None:
         """A warning when a robot starts, or stops, running on the plant's fallback input."""
@@ -414,3 +571,9 @@ class Recorder:
             self.warn(f"robot {j}: {'fallback input (no control in time)' if fell_back[j] else 'controls again'}"
                       f" at tick {k}", tick=k)
         self.fallback = fell_back
+
+
+def _nanmean(x) -> float:
+    x = np.asarray(x, float)
+    x = x[~np.isnan(x)]
+    return float(x.mean()) if x.size else math.nan
