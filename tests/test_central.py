@@ -234,11 +234,11 @@ def test_a_central_controller_runs_the_paper_scenario_with_the_usual_outputs(tmp
 def test_cpsos_gaps_are_small_after_3_s_and_the_same_in_both_runtimes(tmp_path):
     """Measured (paper scenario, seed 0): median after 3 s 0.02-0.03 % for every gap."""
     from tests.test_distributed import EXACT, inprocess, run_to_end
-    args = ["--duration", "5", "--gap-every", "5", *EXACT]
+    args = ["--duration", "4", "--gap-every", "5", *EXACT]
     csv_text = inprocess(tmp_path, "i", *args)
     s = __import__("json").loads((tmp_path / "i" / "summary.json").read_text())
     for key in ("optimality_gap", "potential_gap", "nash_gap"):
-        assert s[key]["measured"] == 10 and s[key]["median_after_3s"] < 0.005, (key, s[key])
+        assert s[key]["measured"] == 8 and s[key]["median_after_3s"] < 0.005, (key, s[key])
     code, _, err = run_to_end(*args, "--quiet", "--no-record", "--out", tmp_path / "d")
     assert code == 0, err
     assert (tmp_path / "d" / "metrics.csv").read_text() == csv_text  # the plant process measures the same

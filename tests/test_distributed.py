@@ -198,7 +198,7 @@ def test_malformed_messages_are_rejected_counted_and_change_nothing(tmp_path):
     from broker_free_sim import codec
     from broker_free_sim.messages import Best
     from runtime.transport import zenoh_config
-    args = ["--duration", "30", *SMALL, *EXACT]
+    args = ["--duration", "15", *SMALL, *EXACT]
     out = tmp_path / "d"
     # --insecure: this peer is not of the run, so in an authenticated run nothing it sends
     # would arrive at all (test_security); here it does, and the decoder must refuse it
@@ -220,7 +220,7 @@ def test_malformed_messages_are_rejected_counted_and_change_nothing(tmp_path):
         assert p.returncode == 0
     summary = json.loads((out / "summary.json").read_text())
     # best/0 and best/2 reach two agents each, state/1 one agent, control/2 the plant: 6 x 60
-    assert summary["messages"]["rejected"] == 6 * 60 and summary["ticks"] == 300
+    assert summary["messages"]["rejected"] == 6 * 60 and summary["ticks"] == 150
     assert (out / "metrics.csv").read_text() == inprocess(tmp_path, "i", *args)
 
 

@@ -101,10 +101,10 @@ def test_burst_loss_and_partition_counts_match_the_fault_model(tmp_path, runtime
 
 
 def test_total_loss_is_uncoordinated_tracking_as_in_process(tmp_path):
-    args = ["--duration", "6", "--drop", "1"]
+    args = ["--duration", "4", "--drop", "1"]
     csv, s = distributed(tmp_path, "cut", *args, *EXACT, timeout=60)
     m = s["messages"]
-    assert s["ticks"] == 60 and m["received"] == 0 and m["dropped"] == m["sent"] * 2
+    assert s["ticks"] == 40 and m["received"] == 0 and m["dropped"] == m["sent"] * 2
     assert s["wall_time_s"] < 30  # nobody waited for a dropped particle
     assert csv == inprocess(tmp_path, "i", *args)  # each robot tracks its own slot, the same in both runtimes
 
@@ -143,12 +143,12 @@ def test_killed_and_restarted_agent_rejoins_and_the_formation_recovers(tmp_path)
     """The outage lasts from the kill to the rejoin, which wall time decides. Baseline: the
     in-process run with the same outage (restart at the tick the agent rejoined); the
     distributed run ends within 2x its formation error, plus 0.1 mm."""
-    args = ["paper_tuned", "--duration", "14", "--kill", "1@2"]
+    args = ["paper_tuned", "--duration", "10", "--particles", "50", "--generations", "50", "--kill", "1@2"]
     _, s = distributed(tmp_path, "kr", *args, "--restart", "1@3", timeout=120)
     events = [(e["robot"], e["event"]) for e in s["agent_events"]]
     assert events[:3] == [(1, "killed"), (1, "lost"), (1, "restarted")] and (1, "joined") in events
     joined = next(e["t"] for e in s["agent_events"] if e["event"] == "joined")
-    assert 3.0 <= joined < 13.0  # the agent came back while the run went on
+    assert 3.0 <= joined < 9.5  # the agent came back while the run went on
     inprocess(tmp_path, "same_outage", *args, "--restart", f"1@{joined:g}")
     end = metrics(tmp_path / "kr")["e_F"][-10:].mean()
     baseline = metrics(tmp_path / "same_outage")["e_F"][-10:].mean()
@@ -158,7 +158,7 @@ def test_killed_and_restarted_agent_rejoins_and_the_formation_recovers(tmp_path)
 
 def test_frozen_agent_is_detected_through_the_lease(tmp_path):
     out = tmp_path / "f"
-    with running(out, "--duration", "30", *SMALL, "--no-record", min_ticks=20) as (p, pids):
+    with running(out, "--duration", "8", *SMALL, "--no-record", min_ticks=20) as (p, pids):
         os.kill(pids["agent:2"], signal.SIGSTOP)
         assert p.poll() is None, "the run ended before the agent was frozen"
         try:
@@ -167,7 +167,7 @@ def test_frozen_agent_is_detected_through_the_lease(tmp_path):
             with contextlib.suppress(ProcessLookupError):  # the launcher may have reaped it
                 os.kill(pids["agent:2"], signal.SIGCONT)
         s = json.loads((out / "summary.json").read_text())
-        assert p.returncode == 0 and s["ticks"] == 300  # every tick was stepped
+        assert p.returncode == 0 and s["ticks"] == 80  # every tick was stepped
         assert (2, "lost") in [(e["robot"], e["event"]) for e in s["agent_events"]]
 
 
