@@ -70,14 +70,17 @@ class RunLog:
                 w.writerow(_csv_row(r))
 
     def stats(self, name: str) -> dict:
-        """{initial, max, mean_last_half, final} of a column over the ticks that have it
-        (None where none has: prediction_error is NaN where nothing was predicted)."""
+        """{initial, max, mean_last_half, final} of a column over the ticks that have it;
+        mean_last_half over those in the second half of the run. None where no tick has it:
+        prediction_error is NaN where nothing was predicted (e.g. every neighbour's plan aged
+        out under total loss), and a mean over the first second must not pass for the run's."""
         x = self.column(name)
-        x = x[~np.isnan(x)] if len(self.rows) else x
+        half = x[len(x) // 2:]
+        x, half = x[~np.isnan(x)], half[~np.isnan(half)]
         if x.size == 0:
             return {"initial": None, "max": None, "mean_last_half": None, "final": None}
         return {"initial": float(x[0]), "max": float(x.max()),
-                "mean_last_half": float(x[len(x) // 2:].mean()), "final": float(x[-1])}
+                "mean_last_half": float(half.mean()) if half.size else None, "final": float(x[-1])}
 
     def gap_stats(self, name: str) -> dict:
         """{median, p95, max, median_after_3s} of a gap over the ticks that measured it (None: none did)."""

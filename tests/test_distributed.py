@@ -160,7 +160,7 @@ def test_distributed_run_leaves_recording_and_figures(tmp_path):
     series = temporal(out / "run.rrd")
     assert index_values(series["/metrics/e_F"], "tick") == list(range(20))
     assert index_values(series["/world/plans/2"], "tick") == list(range(20))
-    assert RrdReader(out / "run.rrd").blueprints()
+    assert len(RrdReader(out / "run.rrd").blueprints()) == 1  # one layout: the viewer opens on it
     for name in ("trajectories.png", "errors.png"):  # their content: test_viz
         assert png_size(out / name) == (1200, 800)
     levels = [(level[0], text[0]) for ch in series["/log"] for text, level in zip(

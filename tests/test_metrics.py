@@ -58,6 +58,17 @@ def test_metrics_csv_and_summary_carry_the_new_metrics(tmp_path):
     assert set(summary["prediction_error"]["links"]) == {f"{i}->{j}" for j in range(3) for i in range(3) if i != j}
 
 
+def test_under_total_loss_the_prediction_error_of_the_second_half_is_none(tmp_path):
+    """Every neighbour's plan ages out after one horizon (1 s): nothing is predicted in the
+    second half, so no mean of it is reported (not the mean over the first second)."""
+    sc = scenario.load(None, {"duration": 3.0, "swarm.particles": 10, "swarm.generations": 5,
+                              "network.faults.drop": 1.0})
+    summary = run_inprocess(sc, tmp_path, quiet=True, plots=False)
+    err = np.genfromtxt(tmp_path / "metrics.csv", delimiter=",", names=True)["prediction_error"]
+    assert not np.isnan(err[:5]).any() and np.isnan(err[15:]).all()
+    assert summary["prediction_error"]["mean_last_half"] is None and summary["prediction_error"]["initial"] == err[0]
+
+
 @pytest.mark.parametrize("k, rounds", [(1, 21), (5, 5), (20, 2), (7, 4)])
 def test_the_exchange_period_sets_the_rounds_per_step(tmp_path, k, rounds):
     """G = 20: bests at generation 0, every K-th, and the last."""

@@ -236,8 +236,10 @@ def _messages_after(recorded, t):
 
 
 def blueprint_properties(path: Path) -> dict:
-    """The final layout's entities and their latest components (the blueprint sent last)."""
+    """The layout's entities and their latest components. A closed file holds exactly one
+    layout: with two, a compacted file may open on either in the viewer."""
     reader = RrdReader(path)
+    assert len(reader.blueprints()) == 1, reader.blueprints()
     best, props = None, {}
     for store in reader.blueprints():
         entities, last = {}, None
@@ -385,3 +387,25 @@ def test_a_lossy_run_shows_the_counters_that_moved(tmp_path):
     summary = __import__("json").loads((tmp_path / "summary.json").read_text())
     last = max(index_values(dropped, "tick"))
     assert value_at(dropped, last, "Scalars:scalars") == [summary["messages"]["links"]["1->0"]["dropped"]]
+
+
+def test_compare_draws_each_runs_errors_and_refuses_bad_input(tmp_path, capsys):
+    a, b = tmp_path / "a", tmp_path / "b"
+    run_inprocess(short_scenario(), a, quiet=True, plots=False)
+    run_inprocess(scenario.load(None, {**SHORT, "network.faults.drop": 1.0}), b, quiet=True, plots=False)
+    runs = [("a", plots.load_metrics(a / "metrics.csv")), ("b", plots.load_metrics(b / "metrics.csv"))]
+    top, bottom = plots.compare_figure(runs).axes
+    for ax, name in ((top, "e_T"), (bottom, "e_F")):
+        assert ax.get_yscale() == "log" and [line.get_label() for line in ax.lines] == ["a", "b"]
+        for line, (_, cols) in zip(ax.lines, runs):
+            drawn = np.where(cols[name] > 0, cols[name], np.nan)  # zeros have no log: left out
+            np.testing.assert_array_equal(line.get_xydata(), np.column_stack([cols["t"], drawn]))
+    out = tmp_path / "cmp.png"
+    assert plots.main(["--compare", str(out), str(a), str(b), "--labels", "clean", "cut"]) == 0
+    assert png_size(out) == (1200, 800) and capsys.readouterr().out.split() == [str(out)]
+    for argv, reason in ((["--compare", str(out), str(a), "--labels", "x", "y"], "2 labels for 1 runs"),
+                         ([str(a), str(b)], "go with --compare"),
+                         (["--compare", str(out), str(a), str(tmp_path)], "no metrics.csv")):
+        with pytest.raises(SystemExit) as e:
+            plots.main(argv)
+        assert e.value.code == 2 and reason in capsys.readouterr().err, argv

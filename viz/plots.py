@@ -5,7 +5,11 @@
 matplotlib's object API on the Agg canvas (no pyplot state) at a fixed size, so a PNG is
 always FIGSIZE x DPI pixels.
 
+`--compare OUT.png RUN_DIR...` draws e_T and e_F of several runs on one log axis each
+(e.g. the paper scenario against paper_tuned, with and without communication).
+
     python -m viz.plots RUN_DIR
+    python -m viz.plots --compare OUT.png RUN_DIR [RUN_DIR ...] [--labels A B ...]
 """
 
 from __future__ import annotations
@@ -119,17 +123,57 @@ def errors_figure(sc, cols) -> Figure:
     return fig
 
 
+def compare_figure(runs: list[tuple[str, dict[str, np.ndarray]]]) -> Figure:
+    """e_T and e_F over time of several runs (label, metrics columns), log10 y axes: the
+    steady states of a converging and a non-converging run differ by orders of magnitude."""
+    fig = Figure(figsize=FIGSIZE, dpi=DPI)
+    top, bottom = fig.subplots(2, 1, sharex=True)
+    for i, (label, cols) in enumerate(runs):
+        for ax, name in ((top, "e_T"), (bottom, "e_F")):
+            positive = np.where(cols[name] > 0, cols[name], np.nan)  # a zero (t = 0 on the path) has no log
+            ax.semilogy(cols["t"], positive, color=COLORS[i % len(COLORS)], lw=1.1, label=label)
+    top.set_ylabel("tracking error $e_T$ [m]")
+    bottom.set_ylabel("formation error $e_F$ [m]")
+    bottom.set_xlabel("t [s]")
+    for ax in (top, bottom):
+        ax.grid(True, which="major", lw=0.3)
+    top.legend(loc="upper right", fontsize=9)
+    top.set_title("tracking and formation errors")
+    return fig
+
+
+def compare(out: Path, run_dirs: list[Path], labels: list[str] | None = None) -> Path:
+    """Write compare_figure of the runs in run_dirs to out; labels default to the folder names."""
+    if labels is not None and len(labels) != len(run_dirs):
+        raise ValueError(f"--labels: {len(labels)} labels for {len(run_dirs)} runs")
+    runs = []
+    for i, d in enumerate(run_dirs):
+        if not (Path(d) / "metrics.csv").is_file():
+            raise RunDirError(f"{d}: no metrics.csv (is this the output folder of a run?)")
+        runs.append((labels[i] if labels else Path(d).name, load_metrics(Path(d) / "metrics.csv")))
+    compare_figure(runs).savefig(out, dpi=DPI)
+    return out
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(
         prog="python -m viz.plots",
-        description="Remake trajectories.png and errors.png of a run from its metrics.csv and scenario.json.")
-    parser.add_argument("run_dir", metavar="RUN_DIR", type=Path,
-                        help="a run's output folder (holds metrics.csv and scenario.json)")
+        description="Remake trajectories.png and errors.png of a run from its metrics.csv and scenario.json, "
+                    "or (--compare) draw the errors of several runs in one figure.")
+    parser.add_argument("run_dirs", metavar="RUN_DIR", type=Path, nargs="+",
+                        help="a run's output folder (holds metrics.csv and scenario.json); several with --compare")
+    parser.add_argument("--compare", metavar="OUT.png", type=Path,
+                        help="write one figure of e_T and e_F (log scale) of every RUN_DIR to OUT.png")
+    parser.add_argument("--labels", nargs="+", metavar="LABEL", help="with --compare: one legend label per RUN_DIR "
+                        "(default: the folder names)")
     args = parser.parse_args(argv)
-    if not args.run_dir.is_dir():
-        parser.error(f"{args.run_dir}: no such folder")
+    for d in args.run_dirs:
+        if not d.is_dir():
+            parser.error(f"{d}: no such folder")
+    if args.compare is None and (len(args.run_dirs) > 1 or args.labels):
+        parser.error("several RUN_DIRs and --labels go with --compare OUT.png")
     try:
-        paths = make_plots(args.run_dir)
+        paths = [compare(args.compare, args.run_dirs, args.labels)] if args.compare else make_plots(args.run_dirs[0])
     except (RunDirError, ValueError) as e:  # ValueError: a bad scenario.json or metrics.csv
         parser.error(str(e))  # exits with status 2
     for p in paths:

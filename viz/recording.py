@@ -14,8 +14,9 @@ generation, `generation`; no wall clock.
 Rows are buffered and sent with `send_columns` every `flush_ticks` ticks and at close,
 one call per entity and flush (Rerun's cost is per call: one `log` per entity and tick
 cost ~1.4 ms a tick for 3 robots, buffering ~0.15 ms plus ~5 ms a flush), so a file
-stopped early is readable up to its last flush. At close the final layout is sent and
-the file is compacted (`rerun rrd optimize`: ~10x fewer chunks, so a long run opens fast).
+stopped early is readable up to its last flush. At close the layout is sent (the only
+one in the file: a logger killed outright leaves its data without a layout) and the
+file is compacted (`rerun rrd optimize`: ~10x fewer chunks, so a long run opens fast).
 The file is only ever written here: no viewer, no server.
 """
 
@@ -110,9 +111,9 @@ def _mirrored(x_range, y_range) -> rrb.VisualBounds2D:
 
 
 def blueprint(scenario: Scenario, error_range=None, counters: list[str] | None = None) -> rrb.Blueprint:
-    """The default layout. At the start of a recording: without data-driven ranges, the
-    messages view only if the scenario has faults. At close: e_T/e_F's axis from the data
-    after the first second, and the counters that moved (a messages view if any did)."""
+    """The layout. Recorder.close passes what the data showed: e_T/e_F's axis from the
+    data after the first second, and the counters that moved (a messages view if any did).
+    Without them: the axis fitted by the viewer, the messages view if the scenario has faults."""
     m = scenario.robots
     half = frame_half_width(scenario)
 
@@ -199,7 +200,10 @@ class Recorder:
         # No wall clock in the data: neither the log_time timeline nor the default start_time
         # property. (Chunk and row ids are time-based still, so files are never byte-identical.)
         self.rec = rr.RecordingStream(application_id=APPLICATION_ID, recording_id=run_id, send_properties=False)
-        self.rec.save(self.path, default_blueprint=blueprint(scenario))
+        # The layout is sent once, at close: `rerun rrd optimize` turns every blueprint's
+        # activation into "make active" in an order of its own, so with a start layout
+        # in the file as well the viewer could open on either (seen: the start one).
+        self.rec.save(self.path)
         rr.set_log_time_enabled(False, recording=self.rec)
         self.rec.send_recording_name(f"{scenario.name} {run_id}")
 
