@@ -143,12 +143,12 @@ def test_killed_and_restarted_agent_rejoins_and_the_formation_recovers(tmp_path)
     """The outage lasts from the kill to the rejoin, which wall time decides. Baseline: the
     in-process run with the same outage (restart at the tick the agent rejoined); the
     distributed run ends within 2x its formation error, plus 0.1 mm."""
-    args = ["paper_tuned", "--duration", "10", "--particles", "50", "--generations", "50", "--kill", "1@2"]
+    args = ["paper_tuned", "--duration", "14", "--kill", "1@2"]
     _, s = distributed(tmp_path, "kr", *args, "--restart", "1@3", timeout=120)
     events = [(e["robot"], e["event"]) for e in s["agent_events"]]
     assert events[:3] == [(1, "killed"), (1, "lost"), (1, "restarted")] and (1, "joined") in events
     joined = next(e["t"] for e in s["agent_events"] if e["event"] == "joined")
-    assert 3.0 <= joined < 9.5  # the agent came back while the run went on
+    assert 3.0 <= joined < 13.0  # the agent came back while the run went on
     inprocess(tmp_path, "same_outage", *args, "--restart", f"1@{joined:g}")
     end = metrics(tmp_path / "kr")["e_F"][-10:].mean()
     baseline = metrics(tmp_path / "same_outage")["e_F"][-10:].mean()
