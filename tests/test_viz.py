@@ -239,20 +239,13 @@ def blueprint_properties(path: Path) -> dict:
     """The layout's entities and their latest components. A closed file holds exactly one
     layout: with two, a compacted file may open on either in the viewer."""
     reader = RrdReader(path)
-    assert len(reader.blueprints()) == 1, reader.blueprints()
-    best, props = None, {}
-    for store in reader.blueprints():
-        entities, last = {}, None
-        for ch in reader.stream(store=store).to_chunks():
-            rb = ch.to_record_batch()
-            ids = [f.name for f in rb.schema if "RowId" in f.name]
-            if ids:
-                row_ids = rb.column(ids[0]).to_pylist()
-                last = max([last] + row_ids) if last is not None else max(row_ids)
-            entities.setdefault(ch.entity_path, {}).update(
-                {f.name: rb.column(f.name)[rb.num_rows - 1].as_py() for f in rb.schema if ":" in f.name})
-        if best is None or (last is not None and last > best):
-            best, props = last, entities
+    stores = reader.blueprints()
+    assert len(stores) == 1, stores
+    props = {}
+    for ch in reader.stream(store=stores[0]).to_chunks():
+        rb = ch.to_record_batch()
+        props.setdefault(ch.entity_path, {}).update(
+            {f.name: rb.column(f.name)[rb.num_rows - 1].as_py() for f in rb.schema if ":" in f.name})
     return props
 
 

@@ -52,12 +52,17 @@ def load_metrics(path: Path) -> dict[str, np.ndarray]:
     return {name: body[:, i] for i, name in enumerate(header)}
 
 
+def require(run_dir: Path, *names: str) -> None:
+    """RunDirError unless run_dir holds every file in names."""
+    for name in names:
+        if not (Path(run_dir) / name).is_file():
+            raise RunDirError(f"{run_dir}: no {name} (is this the output folder of a run?)")
+
+
 def make_plots(run_dir: Path) -> list[Path]:
     """Write trajectories.png and errors.png into run_dir; returns their paths."""
     run_dir = Path(run_dir)
-    for name in ("metrics.csv", "scenario.json"):
-        if not (run_dir / name).is_file():
-            raise RunDirError(f"{run_dir}: no {name} (is this the output folder of a run?)")
+    require(run_dir, "metrics.csv", "scenario.json")
     cols = load_metrics(run_dir / "metrics.csv")
     with open(run_dir / "scenario.json") as f:
         sc = scenario_mod.from_dict(json.load(f))
@@ -146,11 +151,10 @@ def compare(out: Path, run_dirs: list[Path], labels: list[str] | None = None) ->
     """Write compare_figure of the runs in run_dirs to out; labels default to the folder names."""
     if labels is not None and len(labels) != len(run_dirs):
         raise ValueError(f"--labels: {len(labels)} labels for {len(run_dirs)} runs")
-    runs = []
-    for i, d in enumerate(run_dirs):
-        if not (Path(d) / "metrics.csv").is_file():
-            raise RunDirError(f"{d}: no metrics.csv (is this the output folder of a run?)")
-        runs.append((labels[i] if labels else Path(d).name, load_metrics(Path(d) / "metrics.csv")))
+    for d in run_dirs:
+        require(d, "metrics.csv")
+    runs = [(labels[i] if labels else Path(d).name, load_metrics(Path(d) / "metrics.csv"))
+            for i, d in enumerate(run_dirs)]
     compare_figure(runs).savefig(out, dpi=DPI)
     return out
 

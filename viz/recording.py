@@ -110,10 +110,10 @@ def _mirrored(x_range, y_range) -> rrb.VisualBounds2D:
     return rrb.VisualBounds2D(x_range=list(x_range), y_range=[-y_range[1], -y_range[0]])
 
 
-def blueprint(scenario: Scenario, error_range=None, counters: list[str] | None = None) -> rrb.Blueprint:
-    """The layout. Recorder.close passes what the data showed: e_T/e_F's axis from the
-    data after the first second, and the counters that moved (a messages view if any did).
-    Without them: the axis fitted by the viewer, the messages view if the scenario has faults."""
+def blueprint(scenario: Scenario, error_range, counters: list[str]) -> rrb.Blueprint:
+    """The layout, from what the data showed (Recorder.final_blueprint): e_T/e_F's axis
+    range (None: fitted by the viewer), and the counter entities to plot (a messages view
+    if there are any)."""
     m = scenario.robots
     half = frame_half_width(scenario)
 
@@ -139,9 +139,6 @@ def blueprint(scenario: Scenario, error_range=None, counters: list[str] | None =
     timing = series("time per control step [ms]", [f"robots/{j}/{name}" for j in range(m)
                                                    for name in ("compute_ms", "wait_ms")])
     right = [rrb.Tabs(*team, name="team"), rrb.Tabs(*swarms, name="robots"), timing]
-    if counters is None:
-        counters = [f"links/{i}-{j}/{c}" for i, j in links(scenario) for c in COUNTERS] \
-            if not scenario.network.faults.is_null else []
     if counters:  # one tab per counter that moved; more than 8 series: names on hover, no legend
         right.append(rrb.Tabs(*(series(f"{c} (cumulative, per link)", [p for p in counters if p.endswith(f"/{c}")])
                                 for c in COUNTERS + ("rejected",) if any(p.endswith(f"/{c}") for p in counters)),
