@@ -107,8 +107,9 @@ def credentials_file(role: str) -> str:
 def run_inprocess(parser, sc, out: Path, quiet: bool, record) -> int:
     from runtime.inprocess import run_inprocess
     from runtime.signals import Shutdown, shutdown_on_signals
-    if sc.network.mode == "realtime":
-        parser.error("realtime mode runs the plant on the wall clock: drop --inprocess")
+    if sc.network.mode != "sync":
+        parser.error(f"{sc.network.mode} mode runs on the wall clock: drop --inprocess (in-process runs are in "
+                     "simulated time, sync mode)")
     if sc.controller != "cpso" and (sc.network.kill or sc.network.restart or not sc.network.faults.is_null):
         parser.error(f"controller {sc.controller}: one solver for the whole team has no links and no agents to "
                      "fail; faults, --kill and --restart need --controller cpso")

@@ -3,8 +3,9 @@
 `Agent.control_step` is a generator, the one piece of agent code both runtimes run.
 It yields each generation's global best (a `Best` to publish) and is sent back the
 neighbours' `Best` messages that arrived; when done it returns the `Control`.
-`run_steps` drives the steps of one or more agents in lockstep; which messages each
-is sent, and how long to wait for them, is the runtime's `exchange`:
+`run_steps` drives the steps of one or more agents, round by round in (simulated) time
+order; which messages each is sent, and how long to wait for them, is the runtime's
+`exchange`:
 
     controls = run_steps({j: agent.control_step(tick, pose)}, exchange)
 """
@@ -17,9 +18,10 @@ from typing import Callable, Generator, Iterable, Mapping
 import numpy as np
 
 from agents import cpso
+from broker_free_sim.messages import Best, Control
 from broker_free_sim.model import rollout, shift_plan
 from broker_free_sim.scenario import Scenario
-from broker_free_sim.messages import Best, Control
+from broker_free_sim.timing import Timing
 
 
 def robot_rng(seed: int, robot: int) -> np.random.Generator:
@@ -50,6 +52,9 @@ class Agent:
         self.steps_per_tick = sc.dt / mpc.prediction_dt
         self.inertia = np.array([cpso.inertia(g, sw.generations, sw.inertia_start, sw.inertia_end)
                                  for g in range(1, sw.generations + 1)])
+        # The generations that fit the compute budget (sync); an anytime swarm does not plan
+        # for the stop: its inertia falls as over all G generations.
+        self.generations = Timing(sc).generations[robot]
         self.tick = 0
         self.seq = 0  # per-sender message sequence number (the fault model's draws key on it)
         self.sent = 0  # best messages published this tick
@@ -104,10 +109,10 @@ class Agent:
 
         seeds = [warm] + [self.nb_plans[k] for k, (t, _) in enumerate(self.nb_stamp) if t == tick]
         swarm = self.swarm = cpso.initial_swarm(seeds, self.lo, self.hi, sw.particles, self.rng)
-        costs = np.empty(sw.generations)
-        spreads = np.empty(sw.generations)
+        costs = np.empty(last := self.generations)
+        spreads = np.empty(last)
         r = np.empty((2,) + swarm.x.shape)
-        coef, last, every = self.coef, sw.generations, sw.exchange_every
+        coef, every = self.coef, sw.exchange_every
         for g in range(1, last + 1):
             coef[1] = self.inertia[g - 1]
             self.rng.random(out=r)  # r1, r2 per particle and dimension (eq. 3)
@@ -153,28 +158,36 @@ class Agent:
         if every and tick % every == 0 and self.swarm is not None:
             endpoints = rollout(self._pose, self.swarm.positions(), self.scenario.mpc.prediction_dt)[:, -1, :2]
         return {"robot": self.robot, "tick": tick, "best_cost": self.last_costs, "spread": self.last_spreads,
-                "compute_s": self.compute_s, "sent": self.sent,
+                "compute_s": self.compute_s, "sent": self.sent, "iterations": len(self.last_costs),
                 "age": np.asarray(self.neighbour_ages(), np.int64), "endpoints": np.ascontiguousarray(endpoints)}
 
 
 Step = Generator[Best, "Iterable[Best] | None", Control]
 
 
-def run_steps(steps: Mapping[int, Step], exchange: Callable[[dict[int, Best]], dict]) -> dict[int, Control]:
-    """Drive control steps in lockstep until each returns its Control.
+def run_steps(steps: Mapping[int, Step], exchange: Callable[[dict[int, Best]], dict],
+              when: Callable[[Best], int] | None = None) -> dict[int, Control]:
+    """Drive control steps until each returns its Control, round by round in time order.
 
-    Every round, exchange({robot: best}) publishes those bests and returns, per robot, the
-    neighbours' bests it is sent back (ignored after a final best).
+    Each round takes the pending bests of the earliest round time, when(best) (default: all
+    at once, lockstep); exchange({robot: best}) publishes them and returns, per robot, the
+    neighbours' bests it is sent back (ignored after a final best). Robots whose rounds
+    fall at the same time publish before any of them takes.
     """
     pending = {j: next(step) for j, step in steps.items()}
     controls: dict[int, Control] = {}
     while pending:
-        received = exchange(pending)
-        following = {}
-        for j, best in pending.items():
+        if when is None or len(pending) == 1:
+            due = pending
+        else:
+            times = {j: when(b) for j, b in pending.items()}
+            now = min(times.values())
+            due = {j: b for j, b in pending.items() if times[j] == now}
+        received = exchange(due)
+        for j, best in list(due.items()):
             try:
-                following[j] = steps[j].send(None if best.final else received[j])
+                pending[j] = steps[j].send(None if best.final else received[j])
             except StopIteration as done:
                 controls[j] = done.value
-        pending = following
+                del pending[j]
     return controls

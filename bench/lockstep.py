@@ -24,11 +24,14 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 def _peer(idx, n, neighbours, endpoints, rounds, run_id, results, pingpong, credentials):
     from broker_free_sim import scenario
+    from broker_free_sim.inbox import Inbox
     from broker_free_sim.messages import Best
-    from broker_free_sim.exchange import Inbox
-    from runtime.node import Node
+    from broker_free_sim.timing import Timing
+    from runtime.node import Message, Node
 
-    sc = scenario.load(None, {"robots.count": n, "graph.kind": "complete", "swarm.generations": 100_000})
+    # one tick of up to 100,000 generations of 1 ns each: round r at r ns of simulated time
+    sc = scenario.load(None, {"robots.count": n, "graph.kind": "complete", "swarm.generations": 100_000,
+                              "network.generation_time": 1e-9})
     with Node(sc, run_id, endpoints[idx], endpoints[:idx], credentials) as node:
         bus = node.bus
         for i in neighbours:
@@ -37,22 +40,25 @@ def _peer(idx, n, neighbours, endpoints, rounds, run_id, results, pingpong, cred
         bus.declare_alive(str(idx))
         node.wait_for_peers({str(i) for i in range(n)}, 30.0)
         time.sleep(0.2)  # let every peer's subscriptions settle
-        inbox = Inbox(idx, neighbours)
+        timing = Timing(sc)
+        inbox = Inbox(idx, neighbours, timing)
         plan = np.zeros(2 * (sc.mpc.horizon - 1))
         pose = np.zeros(3)
 
-        def offer(key, msg):
-            inbox.offer(msg)
+        def take_in(ev):
+            if isinstance(ev, Message) and isinstance(ev.msg, Best):
+                m = ev.msg
+                inbox.offer(m, ev.size, timing.round_time(m.robot, m.tick, m.generation))
 
-        def receive(r):  # bounded: a peer that died ends the benchmark, not the machine
-            awaited = []
-
-            def done():
-                awaited[:] = inbox.waiting_for((0, r))
-                return not awaited
-            if not node.pump_until(offer, done, time.monotonic() + 30.0, prefer=lambda: f"best/{awaited[0]}"):
-                raise RuntimeError(f"peer {idx}: round {r} not complete within 30 s")
-            inbox.take((0, r))
+        def receive(r):  # as an agent's sync round; bounded: a peer that died ends the benchmark
+            now, deadline = timing.round_time(idx, 0, r), time.monotonic() + 30.0
+            while awaited := inbox.due(0, now):
+                if time.monotonic() > deadline:
+                    raise RuntimeError(f"peer {idx}: round {r} not complete within 30 s")
+                ev = node.receive(1.0, expect=f"best/{awaited[0]}")
+                if ev is not None:
+                    take_in(ev)
+            inbox.take((0, r), now)
 
         def one_round(r):
             node.publish(Best(idx, 0, r, pose, plan, 0.0, False, r + 1))

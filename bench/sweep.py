@@ -26,7 +26,9 @@ runs/sweep-<timestamp>/) gets:
 
 Figures: e_T, e_F, closed_loop_cost, prediction_error (each the mean over the second half
 of a run, in m, m, cost units, m), step_ms (median control-step time), rounds (best
-messages a robot sends per control step: G/K + 1 with K = exchange-every).
+messages a robot sends per control step: G/K + 1 with K = exchange-every), kbit_s (the
+mean load offered to a link, over the links), generations (run per agent and tick: fewer
+than G where the compute budget stopped the swarm).
 
 Exit status: 0 every run succeeded, 1 some run failed (its row marked failed, the sweep
 goes on), 2 bad flag, grid value or scenario (named), 130 interrupted.
@@ -59,10 +61,11 @@ from runtime import cli  # noqa: E402
 
 PROG = "sweep.py"
 RUNTIMES = ("inprocess", "distributed")
-FIGURES = ("e_T", "e_F", "closed_loop_cost", "prediction_error", "step_ms", "rounds")
-UNITS = {"e_T": "m", "e_F": "m", "closed_loop_cost": "", "prediction_error": "m", "step_ms": "ms", "rounds": ""}
+FIGURES = ("e_T", "e_F", "closed_loop_cost", "prediction_error", "step_ms", "rounds", "kbit_s", "generations")
+UNITS = {"e_T": "m", "e_F": "m", "closed_loop_cost": "", "prediction_error": "m", "step_ms": "ms", "rounds": "",
+         "kbit_s": "kbit/s", "generations": ""}
 AXES = {f.name: f for f in cli.FLAGS if f.type in (int, float) and f.field != "seed"}
-FIGSIZE, DPI = (15.0, 8.0), 100  # -> 1500 x 800 pixels
+FIGSIZE, DPI = (20.0, 8.0), 100  # -> 2000 x 800 pixels
 
 
 class SweepError(ValueError):
@@ -189,7 +192,14 @@ def figures(summary: dict) -> dict:
             "closed_loop_cost": summary["closed_loop_cost"]["mean_last_half"],
             "prediction_error": summary["prediction_error"]["mean_last_half"],
             "step_ms": summary["step_time_ms"]["median"],
-            "rounds": summary["messages"]["sent"] / (ticks * robots) if ticks else None}
+            "rounds": summary["messages"]["sent"] / (ticks * robots) if ticks else None,
+            "kbit_s": _mean([link["kbit_s"] for link in summary["messages"]["links"].values()]),
+            "generations": (summary.get("generations") or {}).get("mean")}
+
+
+def _mean(values) -> float | None:
+    values = [v for v in values if v is not None]
+    return sum(values) / len(values) if values else None
 
 
 # ---------------------------------------------------------------- statistics and outputs
@@ -269,7 +279,7 @@ def write_plot(path: Path, axes, cells, about: str) -> None:
     from matplotlib.figure import Figure  # the Agg canvas, no pyplot state
 
     fig = Figure(figsize=FIGSIZE, dpi=DPI)
-    panels = fig.subplots(2, 3).ravel()
+    panels = fig.subplots(2, 4).ravel()
     first, rest = axes[0], axes[1:]
     groups = dict.fromkeys(c["cell"][1:] for c in cells)
     x_of = (lambda v: v[0]) if first.flag.nargs else (lambda v: v)
@@ -285,7 +295,7 @@ def write_plot(path: Path, axes, cells, about: str) -> None:
         if min(xs) > 0 and max(xs) / min(xs) >= 10:
             ax.set_xscale("log")
         finite = [c[name][0] for c in cells if c[name][0] > 0]
-        if name not in ("rounds",) and finite and max(finite) / min(finite) >= 10:
+        if name not in ("rounds", "generations") and finite and max(finite) / min(finite) >= 10:
             ax.set_yscale("log")
         ax.grid(True, alpha=0.3)
     if rest:
@@ -362,6 +372,9 @@ def main(argv=None) -> int:
         parser.error("--jobs must be >= 1")
     if min(args.seeds) < 0:
         parser.error("--seeds must be >= 0")
+    if args.runtime == "inprocess" and args.mode not in (None, "sync"):
+        parser.error(f"--mode {args.mode} runs on the wall clock: add --runtime distributed (in-process runs are in "
+                     "simulated time, sync mode)")
     seeds = list(dict.fromkeys(args.seeds))
     points = [Point(cell, s) for cell in itertools.product(*(a.values for a in axes)) for s in seeds]
     try:

@@ -1,7 +1,10 @@
 """The wire format of the messages in `messages.py`: msgpack maps, checked on the way in.
 
-A message is one map: the header keys `schema` (its version), `kind` and `run`, then
-the message's fields under their own names. Float and int arrays travel as [dtype, shape,
+A message is one map: the header keys `schema` (its version) and `kind`, then the
+message's fields under their own names. The run is not in the body: every key of a run
+starts with `cpso/<run_id>/`, and a subscriber hears its own run's keys only. So a
+message has the same size in every run and runtime (`wire_size`), which the bandwidth
+model of the links depends on. Float and int arrays travel as [dtype, shape,
 raw little-endian bytes] ('<f8', '<i8'); scalars as msgpack floats, ints and bools.
 Encoding and decoding are derived from each field's spec. Decoding untrusted bytes
 checks size, types, shapes, finiteness and bounds, and that the message is on its own
@@ -14,23 +17,23 @@ import logging
 import math
 import sys
 import time
-from dataclasses import fields
+from dataclasses import fields, replace
 from typing import Callable
 
 import msgpack
 import numpy as np
 
-from broker_free_sim.messages import KINDS, SCHEMA_VERSION, Flag, Floats, Int, Ints, Plan, Pose, Real
+from broker_free_sim.messages import KINDS, SCHEMA_VERSION, Best, Flag, Floats, Int, Ints, Plan, Pose, Real
 
 MAX_MESSAGE_BYTES = 1 << 20
 MAX_ARRAY_LEN = 1 << 16
-_HEADER = ("schema", "kind", "run")
+_HEADER = ("schema", "kind")
 _F8, _I8 = "<f8", "<i8"  # the wire's dtypes: every float array, every int array
 _F8_DTYPE, _I8_DTYPE = np.dtype(_F8), np.dtype(_I8)
 _NATIVE = {_F8: np.dtype(np.float64), _I8: np.dtype(np.int64)}
 _I64_MAX = 2**63 - 1
 _BOUND_TOL = 1e-9  # slack on the plan and input bounds: a clipped value may sit a rounding error outside
-_MAX_STR = 256  # run ids, kinds, dtype strings and keys are short
+_MAX_STR = 256  # kinds, dtype strings and keys are short
 _MAX_CONTAINER = 32  # no map in the schema has more keys, no list more items (arrays travel as bin)
 _KIND_OF = {cls: kind for kind, cls in KINDS.items()}
 
@@ -65,7 +68,7 @@ _ENCODERS = {cls: tuple((name, _ENCODE[type(s)]) for name, s in specs) for cls, 
 assert not {name for specs in _FIELDS.values() for name, _ in specs} & set(_HEADER), "a field named like a header key"
 
 
-def encode(msg, run_id: str) -> bytes:
+def encode(msg) -> bytes:
     """msgpack bytes of a message: the header, then its fields by name.
 
     Encoding trusts its caller: it converts types but checks no bounds (decoding does).
@@ -73,10 +76,41 @@ def encode(msg, run_id: str) -> bytes:
     encoders = _ENCODERS.get(type(msg))
     if encoders is None:
         raise TypeError(f"cannot encode a {type(msg).__name__}: not one of {', '.join(KINDS)}")
-    d = {"schema": SCHEMA_VERSION, "kind": _KIND_OF[type(msg)], "run": run_id}
+    d = {"schema": SCHEMA_VERSION, "kind": _KIND_OF[type(msg)]}
     for name, conv in encoders:
         d[name] = conv(getattr(msg, name))
     return msgpack.packb(d)
+
+
+def _uint_size(n: int) -> int:
+    """The bytes msgpack writes a non-negative int in."""
+    return 1 if n < 128 else 2 if n < 256 else 3 if n < 65536 else 5 if n < 4294967296 else 9
+
+
+_INT_FIELDS = {cls: tuple(name for name, s in specs if type(s) is Int) for cls, specs in _FIELDS.items()}
+_ARRAY_FIELDS = {cls: tuple(name for name, s in specs if type(s) in (Floats, Ints, Pose, Plan))
+                 for cls, specs in _FIELDS.items()}
+_SIZE_BASE: dict = {}
+
+
+def wire_size(msg) -> int:
+    """len(encode(msg)), without encoding it: the size on the wire that the links' bandwidth
+    model charges. Messages of one kind whose arrays have the same shapes differ in size only
+    by their ints (msgpack writes an int in 1 to 9 bytes; a float always in 9, a bool in 1)."""
+    cls = type(msg)
+    if cls is Best:  # the hot path: hundreds of bests a control step
+        base = _SIZE_BASE.get(len(msg.plan))
+        if base is not None:
+            u = _uint_size
+            return base + u(msg.robot) + u(msg.tick) + u(msg.generation) + u(msg.seq)
+    ints = _INT_FIELDS[cls]
+    key = (cls, *[getattr(msg, name).shape for name in _ARRAY_FIELDS[cls]])
+    base = _SIZE_BASE.get(key)
+    if base is None:
+        base = _SIZE_BASE[key] = len(encode(replace(msg, **dict.fromkeys(ints, 0)))) - len(ints)
+        if cls is Best and msg.pose.shape == (3,):
+            _SIZE_BASE[len(msg.plan)] = base
+    return base + sum([_uint_size(getattr(msg, name)) for name in ints])
 
 
 # ---------------------------------------------------------------- decoding
@@ -132,22 +166,21 @@ class Decoder:
     """Validates untrusted bytes into messages, against one run's limits.
 
     Every failure raises DecodeError with a short reason; a message that decodes is safe to
-    apply: right run, robot ids in range, on the key of its kind and robot, arrays of the
+    apply: robot ids in range, on the key of its kind and robot, arrays of the
     expected dtype and shape, finite where they must be, plans and inputs within bounds.
     """
 
-    def __init__(self, run_id: str, robots: int, plan_len: int, generations: int, particles: int,
+    def __init__(self, robots: int, plan_len: int, generations: int, particles: int,
                  v_max: float, omega_max: float, neighbours=None):
         """neighbours: each robot's neighbour ids (default: every other robot)."""
-        if not (isinstance(run_id, str) and robots >= 1 and plan_len >= 2 and plan_len % 2 == 0
+        if not (robots >= 1 and plan_len >= 2 and plan_len % 2 == 0
                 and generations >= 1 and particles >= 1 and v_max > 0 and omega_max > 0):
-            raise ValueError("Decoder limits: a str run id; robots, generations, particles >= 1; an even "
-                             f"plan_len >= 2; positive bounds; got {run_id!r}, {robots}, {plan_len}, "
+            raise ValueError("Decoder limits: robots, generations, particles >= 1; an even "
+                             f"plan_len >= 2; positive bounds; got {robots}, {plan_len}, "
                              f"{generations}, {particles}, {v_max}, {omega_max}")
         if neighbours is None:
             neighbours = tuple(tuple(i for i in range(robots) if i != j) for j in range(robots))
         self.neighbour_counts = [len(n) for n in neighbours]
-        self.run_id = run_id
         self.robots, self.plan_len, self.generations, self.particles = int(robots), int(plan_len), \
             int(generations), int(particles)
         self.v_max, self.omega_max = float(v_max), float(omega_max)
@@ -161,9 +194,9 @@ class Decoder:
                           for kind in KINDS}  # the bus key each message travels on, as Message.key() gives it
 
     @classmethod
-    def for_scenario(cls, scenario, run_id: str) -> "Decoder":
+    def for_scenario(cls, scenario) -> "Decoder":
         mpc, sw = scenario.mpc, scenario.swarm
-        return cls(run_id, scenario.robots, 2 * (mpc.horizon - 1), sw.generations, sw.particles,
+        return cls(scenario.robots, 2 * (mpc.horizon - 1), sw.generations, sw.particles,
                    mpc.v_max, mpc.omega_max, scenario.neighbours)
 
     def decode(self, data, key: str | None = None):
@@ -202,9 +235,6 @@ class Decoder:
         if d.keys() != self._keys[kind]:
             extra, missing = sorted(map(str, d.keys() - self._keys[kind])), sorted(self._keys[kind] - d.keys())
             raise DecodeError(f"{kind}: extra keys {_show(extra)}, missing keys {missing}")
-        run = d["run"]
-        if type(run) is not str or run != self.run_id:
-            raise DecodeError(f"run id {_show(run)}, expected {self.run_id!r}")
         done = {}
         for name, check in self._fields[kind]:
             done[name] = check(d[name], done)

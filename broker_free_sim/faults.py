@@ -1,9 +1,12 @@
-"""Link faults: delay, jitter, drops, Gilbert-Elliott burst loss and partitions.
+"""Link faults: delay, jitter, drops, Gilbert-Elliott burst loss, partitions, and the
+link's capacity (bandwidth and queue).
 
 The model is applied by the receiver of a robot-to-robot link (sender -> receiver) as each
 "best" message comes off the transport: `FaultModel.decide(sender, receiver, seq, t)` says
 whether the message is delivered and after what delay. Every draw is a function of (run
 seed, link, message seq) only, so a fault pattern is the same in every runtime and run.
+The bandwidth and queue are deterministic: `timing.Link` turns them, with the verdict,
+into the message's arrival time.
 
 Scenario form (every key optional; the defaults are no faults)::
 
@@ -19,7 +22,13 @@ Scenario form (every key optional; the defaults are no faults)::
     [[network.links]]         # per-link override; unset keys inherit [network.faults]
     from = 0                  # sender robot id (0-based)
     to = 1                    # receiver robot id
-    drop = 0.5                # any of delay, jitter, jitter_distribution, drop, burst
+    drop = 0.5                # any of delay, jitter, jitter_distribution, drop, burst, bandwidth, queue
+
+Capacity: `bandwidth` (kbit/s per directed link, 1 kbit = 1000 bits; default inf,
+unlimited) and `queue` (messages that may wait for the link; default unlimited). A
+message's transmission takes its bytes x 8 / bandwidth; messages wait first in first out
+behind the ones the link is still sending; one that finds `queue` messages waiting is
+dropped ("overflow"). Every transmitted message occupies the link, lost or not.
 
 Burst loss: a two-state chain per link that moves once per message (good -> bad with
 p_enter, bad -> good with p_exit) before the message is judged; in the bad state every
@@ -54,7 +63,6 @@ from broker_free_sim.validation import ScenarioError, Table
 JITTER_DISTRIBUTIONS = ("uniform", "normal", "exponential")
 BLOCK = 1024  # messages drawn ahead at a time, per link
 _DRAWS = 4  # uniforms per message: drop, burst chain, jitter a, jitter b (normal only)
-_PARAM_KEYS = ("delay", "jitter", "jitter_distribution", "drop", "burst")
 _NUMBER = r"(?:\d+(?:\.\d*)?|\.\d+)(?:[eE][+-]?\d+)?"
 _WINDOW = re.compile(rf"\s*({_NUMBER})\s*-\s*({_NUMBER}|inf)\s*")
 PARTITION_SYNTAX = "'G|G|...@t0-t1', G a comma-separated list of robot ids, e.g. '0,1|2@10-20'"
@@ -72,11 +80,14 @@ class LinkParams:
     jitter_distribution: str = "uniform"
     drop: float = 0.0
     burst: tuple[float, float] | None = None  # (p_enter, p_exit)
+    bandwidth: float = math.inf  # kbit/s
+    queue: int | None = None  # messages that may wait for the link (None: any number)
 
     @property
     def is_null(self) -> bool:
+        """Nothing happens on this link: no delay, no loss, no capacity limit."""
         return (self.delay == 0 and self.jitter == 0 and self.drop == 0
-                and (self.burst is None or self.burst[0] == 0))
+                and (self.burst is None or self.burst[0] == 0) and math.isinf(self.bandwidth))
 
 
 @dataclass(frozen=True)
@@ -132,7 +143,9 @@ class FaultConfig:
         """A plain form for summary.json, in the scenario's own keys."""
         def params(p: LinkParams) -> dict:
             return {"delay": p.delay, "jitter": p.jitter, "jitter_distribution": p.jitter_distribution,
-                    "drop": p.drop, "burst": list(p.burst) if p.burst else []}
+                    "drop": p.drop, "burst": list(p.burst) if p.burst else [],
+                    "bandwidth": None if math.isinf(p.bandwidth) else p.bandwidth,  # JSON has no inf
+                    "queue": p.queue}
         return {**params(self.default), "partitions": [str(p) for p in self.partitions],
                 "links": [{"from": s, "to": r, **params(p)} for s, r, p in self.links]}
 
@@ -173,12 +186,21 @@ def _link_params(t: Table, inherit: LinkParams) -> LinkParams:
     if (not isinstance(burst, list) or len(burst) not in (0, 2)
             or not all(isinstance(p, (int, float)) and not isinstance(p, bool) and 0 <= p <= 1 for p in burst)):
         raise ScenarioError(t.name("burst"), burst, "[p_enter, p_exit], each in [0, 1], or [] for none")
+    bandwidth = t.get("bandwidth", inherit.bandwidth)
+    if bandwidth is None:  # JSON's form of inf (summary.json, scenario.json)
+        bandwidth = math.inf
+    if not (isinstance(bandwidth, (int, float)) and not isinstance(bandwidth, bool) and bandwidth > 0):
+        raise ScenarioError(t.name("bandwidth"), bandwidth, "a number of kbit/s > 0, or inf for unlimited")
+    queue = t.get("queue", inherit.queue)
+    if queue is not None and (not isinstance(queue, int) or isinstance(queue, bool) or queue < 0):
+        raise ScenarioError(t.name("queue"), queue, "an integer >= 0: the messages that may wait for the link")
     return LinkParams(
         delay=t.number("delay", inherit.delay, lo=0.0),
         jitter=t.number("jitter", inherit.jitter, lo=0.0),
         jitter_distribution=t.choice("jitter_distribution", inherit.jitter_distribution, JITTER_DISTRIBUTIONS),
         drop=t.number("drop", inherit.drop, lo=0.0, hi=1.0),
         burst=(float(burst[0]), float(burst[1])) if burst else None,
+        bandwidth=float(bandwidth), queue=queue,
     )
 
 
@@ -364,15 +386,6 @@ class FaultModel:
 def link_model(config: FaultConfig, seed: int) -> FaultModel | None:
     """A receiver's model of its robot-to-robot links; None when there are no faults."""
     return None if config.is_null else FaultModel(config, seed)
-
-
-def lag_generations(delay_s: float, generation_s: float) -> int:
-    """A delay in whole generations of lag: ceil(delay / generation), 0 for no delay."""
-    if not generation_s > 0 or not delay_s >= 0:
-        raise ValueError(f"lag_generations: need delay >= 0 and generation > 0, got {delay_s}, {generation_s}")
-    n = delay_s / generation_s
-    r = round(n)
-    return int(r) if abs(n - r) <= 1e-9 * max(1.0, r) else math.ceil(n)  # 0.07 / 0.01 is 7.000000000000001
 
 
 class FailureSchedule:

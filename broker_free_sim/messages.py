@@ -14,7 +14,7 @@ from dataclasses import dataclass, field, fields
 
 import numpy as np
 
-SCHEMA_VERSION = 2  # 2: wire keys are the field names; no header sender, generation or seq
+SCHEMA_VERSION = 3  # 3: no run id in the body (the key carries it), so a message's size is the same in every run
 
 
 # ---------------------------------------------------------------- field specs
@@ -158,10 +158,13 @@ class Telemetry:
     """Agent j, per tick: convergence of its swarm, its time split and its links' counts.
 
     The per-link arrays are indexed like `neighbours` (the senders, robot ids) and count
-    this tick only: received (delivered after the fault model), dropped (by the fault
-    model), late (arrived after the generation it was meant for), missed (generations
-    that went on without that neighbour's particle); age is how old, in ticks, the
+    this tick only (broker_free_sim/inbox.py): received (delivered by the link model),
+    dropped (lost by it), overflow (dropped at the link's full queue), missed (exchange
+    rounds that went on without a newer particle from that neighbour), bytes (payload
+    offered on the link) and bytes_received (delivered); age is how old, in ticks, the
     neighbour's plan used at the end of the tick was (-1: none ever received).
+    iterations: the generations the swarm ran this tick (fewer than the scenario's when its
+    compute budget stopped it), or a gradient solver's iterations.
 
     The time split of the step (s): compute (the swarm), wait (for neighbours' particles,
     decoding them included), publish (encoding and handing this agent's messages to the
@@ -176,15 +179,17 @@ class Telemetry:
     wait_s: float = spec(Real(nonneg=True), default=0.0, time_split=True)
     publish_s: float = spec(Real(nonneg=True), default=0.0, time_split=True)
     decode_s: float = spec(Real(nonneg=True), default=0.0, time_split=True)
-    iterations: int = spec(COUNT, default=0)  # the solver's: generations (PSO) or L-BFGS-B iterations
+    iterations: int = spec(COUNT, default=0)  # the solver's: generations run (PSO) or L-BFGS-B iterations
     grad_norm: float = spec(Real(nonneg=True, nan=True), default=math.nan)  # projected gradient at the solution
     sent: int = spec(COUNT, default=0)
     rejected: int = spec(COUNT, default=0)
     neighbours: np.ndarray = spec(Ints((None,), robot_ids=True), default_factory=_ints0)
     received: np.ndarray = spec(Ints(PER_LINK), default_factory=_ints0, link_count=True)
     dropped: np.ndarray = spec(Ints(PER_LINK), default_factory=_ints0, link_count=True)
-    late: np.ndarray = spec(Ints(PER_LINK), default_factory=_ints0, link_count=True)
+    overflow: np.ndarray = spec(Ints(PER_LINK), default_factory=_ints0, link_count=True)
     missed: np.ndarray = spec(Ints(PER_LINK), default_factory=_ints0, link_count=True)
+    bytes: np.ndarray = spec(Ints(PER_LINK), default_factory=_ints0, link_count=True)
+    bytes_received: np.ndarray = spec(Ints(PER_LINK), default_factory=_ints0, link_count=True)
     age: np.ndarray = spec(Ints(PER_LINK, lo=-1), default_factory=_ints0)
     endpoints: np.ndarray = spec(Floats(("<=particles", 2)), default_factory=_floats0(0, 2))  # particles' end points
 

@@ -156,10 +156,15 @@ def write_outputs(out_dir: Path, log: RunLog, summary_dict: dict) -> None:
 
 
 class TelemetryLog:
-    """Aggregates agents' telemetry: time split per step and message counts per link."""
+    """Aggregates agents' telemetry: time split per step, generations run, and message
+    counts per link."""
 
-    def __init__(self):
+    def __init__(self, generations: int | None = None):
+        """generations: the swarm's G, to count the ticks a compute budget stopped it short
+        of (None: a controller without generations)."""
+        self.planned = generations
         self.times: dict[str, list[float]] = {name: [] for name in TIME_SPLIT}  # per agent and tick
+        self.iterations: list[int] = []  # per agent and tick
         self.sent = 0
         self.rejected = 0
         self.links: dict[str, dict[str, int]] = {}
@@ -169,6 +174,7 @@ class TelemetryLog:
     def add(self, tel) -> None:
         for name, values in self.times.items():
             values.append(getattr(tel, name))
+        self.iterations.append(int(tel.iterations))
         self.sent += int(tel.sent)
         self.sent_by[tel.robot] = self.sent_by.get(tel.robot, 0) + int(tel.sent)
         self.rejected += int(tel.rejected)
@@ -179,11 +185,23 @@ class TelemetryLog:
                 link[name] += int(getattr(tel, name)[k])
             link["max_age"] = max(link["max_age"], int(tel.age[k]))  # ticks, of the plan used
 
-    def messages(self, extra_rejected: int = 0) -> dict:
+    def messages(self, duration_s: float, extra_rejected: int = 0) -> dict:
+        """summary.json's `messages`: totals, and per link its counts and its mean offered
+        load `kbit_s` (bytes x 8 / 1000 / the run's simulated seconds)."""
         total = {"sent": self.sent}
         for name in LINK_COUNTS:
             total[name] = sum(link[name] for link in self.links.values())
         total["rejected"] = self.rejected + extra_rejected
-        links = {name: {"sent": self.sent_by.get(int(name.split("->")[0]), 0), **c}
+        links = {name: {"sent": self.sent_by.get(int(name.split("->")[0]), 0), **c,
+                        "kbit_s": 8e-3 * c["bytes"] / duration_s if duration_s > 0 else None}
                  for name, c in sorted(self.links.items())}
         return {**total, "links": links}
+
+    def generations(self) -> dict | None:
+        """Generations run per agent and tick {mean, min, max}, and `budget_stops`: the
+        agent-ticks a compute budget stopped short of G (None without a swarm)."""
+        if self.planned is None or not self.iterations:
+            return None
+        x = np.asarray(self.iterations)
+        return {"mean": float(x.mean()), "min": int(x.min()), "max": int(x.max()),
+                "budget_stops": int((x < self.planned).sum())}

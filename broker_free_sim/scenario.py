@@ -53,8 +53,13 @@ class Network:
     exchange_timeout: float = 0.5  # s, one generation's wait for a neighbour
     control_timeout: float = 5.0  # s, the plant's wait for a control
     faults: faults_mod.FaultConfig = field(default_factory=faults_mod.FaultConfig)
-    generation_time: float = 0.0005  # s: in-process, a delay d lags ceil(d / generation_time) generations
-    compute_budget: float | None = None  # s per tick for the agents in realtime mode (None: 0.8 dt / speed)
+    # Simulated seconds one generation of one agent takes (sync mode; per robot if a tuple):
+    # 100 generations fill half the paper's 0.1 s control period.
+    generation_time: float | tuple[float, ...] = 0.0005
+    # The agents' compute budget per tick, s: simulated in sync mode (None: the control
+    # period dt), wall-clock in realtime mode (None: 0.8 dt / speed). A swarm stops, anytime,
+    # at the budget and sends its best plan.
+    compute_budget: float | None = None
     speed: float = 1.0  # realtime mode: wall-clock speed-up of the plant
     kill: tuple[tuple[int, float], ...] = ()  # (robot, sim time): SIGKILL the agent
     restart: tuple[tuple[int, float], ...] = ()  # (robot, sim time): start it again
@@ -64,7 +69,15 @@ class Network:
         return dt / self.speed
 
     def budget(self, dt: float) -> float:
-        return self.compute_budget if self.compute_budget is not None else 0.8 * self.tick_period(dt)
+        """The agents' compute budget per tick: simulated seconds (sync), wall seconds (realtime)."""
+        if self.compute_budget is not None:
+            return self.compute_budget
+        return dt if self.mode == "sync" else 0.8 * self.tick_period(dt)
+
+    def generation_times(self, robots: int) -> tuple[float, ...]:
+        """Each robot's simulated seconds per generation."""
+        t = self.generation_time
+        return tuple(t) if isinstance(t, tuple) else (t,) * robots
 
 
 @dataclass(frozen=True)
@@ -209,7 +222,7 @@ def from_dict(raw: dict) -> Scenario:
     neighbours, graph_name = _graph(top.table("graph"), count)
     mpc = _mpc(top.table("mpc"))
     swarm = _swarm(top.table("swarm"))
-    network = _network(top.table("network"), count)
+    network = _network(top.table("network"), count, dt)
     recording = _recording(top.table("recording"))
     top.close()
     for arr in (poses, offsets):
@@ -294,20 +307,31 @@ def _swarm(t: Table) -> Swarm:
     return swarm
 
 
-def _network(t: Table, count: int) -> Network:
+def _network(t: Table, count: int, dt: float) -> Network:
     d = Network()
+    mode = t.choice("mode", d.mode, MODES)
     budget = t.get("compute_budget", d.compute_budget)
+    if budget is not None:
+        budget = t.number("compute_budget", budget, lo=0.0, lo_open=True, hi=dt if mode == "sync" else math.inf)
+    gen = t.get("generation_time", d.generation_time)
+    if isinstance(gen, list):
+        gen = t.vector("generation_time", gen, count, lo=0.0, lo_open=True)
+    else:
+        gen = t.number("generation_time", gen, lo=0.0, lo_open=True)
     network = Network(
-        mode=t.choice("mode", d.mode, MODES),
+        mode=mode,
         exchange_timeout=t.number("exchange_timeout", d.exchange_timeout, lo=0.0, lo_open=True),
         control_timeout=t.number("control_timeout", d.control_timeout, lo=0.0, lo_open=True),
         faults=faults_mod.parse_faults(t.get("faults", None), t.get("links", None), count),
-        generation_time=t.number("generation_time", d.generation_time, lo=0.0, lo_open=True),
-        compute_budget=None if budget is None else t.number("compute_budget", budget, lo=0.0, lo_open=True),
+        generation_time=gen, compute_budget=budget,
         speed=t.number("speed", d.speed, lo=0.0, lo_open=True),
         kill=_agent_events(t, "kill", count),
         restart=_agent_events(t, "restart", count),
     )
+    if mode == "sync" and max(network.generation_times(count)) > network.budget(dt):
+        raise ScenarioError("network.generation_time", t.raw.get("generation_time", d.generation_time),
+                            f"at most the compute budget per tick ({network.budget(dt):g} s): at least one "
+                            "generation must fit")
     t.close()
     return network
 

@@ -1,9 +1,16 @@
 """Robot agent j as its own process: subscribe to its state and its neighbours' bests,
 run `Agent.control_step`, publish its bests, its control and its telemetry.
 
-The exchange waits (sync mode) for each neighbour's particle of the generation, at most
-`exchange_timeout`; a neighbour whose liveliness token is gone is not waited for, and
-a particle that the link's fault model dropped counts as already timed out.
+One round of the exchange (`exchange`): publish this generation's best, wait for what
+the mode says must be in, hand the agent what has arrived.
+- sync: time is simulated (broker_free_sim/timing.py). The agent waits only for the
+  neighbours' bests that may have arrived by its round's simulated time (`Inbox.due`):
+  with a link delay of L generations it runs up to L generations ahead of them.
+- realtime: the agent waits for each neighbour's particle of the same generation, until
+  its compute budget for the tick is spent; delays are wall time.
+- async: it never waits and takes what has arrived (wall time).
+Every wait is bounded by `exchange_timeout`; a neighbour whose liveliness token is gone is
+not waited for, nor, for the rest of the tick, one whose wait timed out.
 """
 
 from __future__ import annotations
@@ -12,10 +19,11 @@ import math
 import time
 
 from agents.agent import Agent, run_steps
-from broker_free_sim.exchange import Inbox, telemetry
 from broker_free_sim.faults import link_model
+from broker_free_sim.inbox import Inbox, telemetry
 from broker_free_sim.messages import Best, State
-from runtime.node import Node
+from broker_free_sim.timing import Timing
+from runtime.node import MAX_WAIT_S, Liveliness, Message, Node
 
 
 class AgentProcess:
@@ -23,7 +31,8 @@ class AgentProcess:
         sc = node.scenario
         self.node, self.robot = node, robot
         self.agent = Agent(sc, robot)
-        self.inbox = Inbox(robot, self.agent.neighbours, link_model(sc.network.faults, sc.seed))
+        self.timing = Timing(sc)
+        self.inbox = Inbox(robot, self.agent.neighbours, self.timing, link_model(sc.network.faults, sc.seed))
         self.mode = sc.network.mode
         self.timeout = sc.network.exchange_timeout
         self.budget = sc.network.budget(sc.dt)
@@ -32,56 +41,87 @@ class AgentProcess:
         self.wait_s = 0.0
         self.rejected_before = 0
 
-    def handle(self, key: str, msg) -> None:
-        if isinstance(msg, Best):
-            self.inbox.offer(msg, time.monotonic(), msg.tick * self.node.scenario.dt)
-        elif isinstance(msg, State) and (self.state is None or msg.tick > self.state.tick):
-            self.state = msg
+    # -- what comes in ------------------------------------------------------------------
+    def take_in(self, ev) -> None:
+        """An inbound event: a neighbour's best goes to the inbox (sent at its round's
+        simulated time in sync mode, now otherwise), the newest state is kept, a neighbour
+        that is gone will start afresh if it comes back."""
+        if isinstance(ev, Message):
+            msg = ev.msg
+            if isinstance(msg, Best):
+                sent = (self.timing.round_time(msg.robot, msg.tick, msg.generation) if self.mode == "sync"
+                        else time.monotonic_ns())
+                self.inbox.offer(msg, ev.size, sent)
+            elif isinstance(msg, State) and (self.state is None or msg.tick > self.state.tick):
+                self.state = msg
+        elif isinstance(ev, Liveliness) and not ev.alive and ev.name.isdigit():
+            self.inbox.lost(int(ev.name))
 
     def live(self, i: int) -> bool:
         return str(i) in self.node.alive
 
-    def wait(self, done, prefer=None) -> None:
-        """Take messages until done() or this generation's deadline; the time counts as waiting."""
+    def wait(self, missing, tick: int, until: float = math.inf) -> None:
+        """Take events while missing() names neighbours whose particles are still to come,
+        blocking on the first one's channel; at most exchange_timeout (and until `until`),
+        after which those still missing are not waited for again in this tick. In the
+        wall-clock modes a delayed particle arrives on the clock: the wait wakes for it."""
         t0 = time.monotonic()
-        self.node.pump_until(self.handle, done, min(t0 + self.timeout, self.tick_deadline), self.inbox.release,
-                             prefer)
+        deadline = min(t0 + self.timeout, until)
+        while True:
+            wake = deadline
+            if self.mode != "sync":
+                arrival = self.inbox.arrive(time.monotonic_ns())
+                if arrival is not None:
+                    wake = min(wake, arrival * 1e-9)  # monotonic_ns and monotonic read one clock
+            awaited = missing()
+            if not awaited:
+                break
+            now = time.monotonic()
+            if now >= deadline:
+                for i in awaited:
+                    self.inbox.timed_out(i, tick)
+                break
+            ev = self.node.receive(min(max(wake - now, 0.0), MAX_WAIT_S), expect=f"best/{awaited[0]}")
+            if ev is not None:
+                self.take_in(ev)
         self.wait_s += time.monotonic() - t0
 
+    # -- one round of the exchange ---------------------------------------------------------
     def exchange(self, bests: dict) -> dict:
-        """Publish this generation's best; return the neighbours' bests of the same generation."""
+        """Publish this generation's best; return the neighbours' bests the agent may use now."""
         best = bests[self.robot]
         self.node.publish(best)
         if best.final:
             return {self.robot: None}
-        stamp = (best.tick, best.generation)
-        if self.mode != "async":  # sync, and realtime within the tick's budget
-            awaited = []
-
-            def done():
-                awaited[:] = self.inbox.waiting_for(stamp, self.live)
-                return not awaited
-            self.wait(done, lambda: f"best/{awaited[0]}")  # block on a neighbour still to come
+        tick, stamp = best.tick, (best.tick, best.generation)
+        if self.mode == "sync":
+            now = self.timing.round_time(self.robot, *stamp)
+            self.wait(lambda: self.inbox.due(tick, now, self.live), tick)
+        elif self.mode == "realtime":
+            self.wait(lambda: self.inbox.waiting_for(stamp, self.live), tick, self.tick_deadline)
+            now = time.monotonic_ns()
         else:  # async: never wait, take whatever has arrived
-            self.node.drain(self.handle)
-            self.inbox.release(time.monotonic())
-        return {self.robot: self.inbox.take(stamp)}
+            self.node.take_queued(self.take_in)
+            now = time.monotonic_ns()
+        return {self.robot: self.inbox.take(stamp, now)}
 
     def await_finals(self, tick: int) -> None:
         """Let the neighbours' final bests of the tick come in before reporting it, so that
         every message is counted in the telemetry of its own tick (as in-process). They
         were sent with the neighbours' controls: a round trip at most, bounded anyway."""
         if self.mode != "async":
-            self.wait(lambda: not self.inbox.finals_pending(tick, self.live))
+            alive = self.node.alive
+            self.wait(lambda: self.inbox.finals_pending(tick, lambda i: f"{i}/ready" in alive), tick)
 
     def next_state(self, after_tick: int) -> State | None:
         """Wait for the state of a tick after `after_tick`; None once the plant is gone."""
         def ready():
             return (self.state is not None and self.state.tick > after_tick) or "plant" not in self.node.alive
-        self.node.pump_until(self.handle, ready, prefer=lambda: f"state/{self.robot}")
+        self.node.take_until(self.take_in, ready, expect=f"state/{self.robot}")
         s = self.state
         return s if s is not None and s.tick > after_tick else None
 
+    # -- the agent's life -----------------------------------------------------------------
     def run(self) -> None:
         node, tick = self.node, -1
         while (state := self.next_state(tick)) is not None:
@@ -108,7 +148,7 @@ def run_agent(scenario, robot: int, run_id: str, listen, connect, ready_timeout:
             bus.subscribe(f"best/{i}")
         bus.watch_alive("alive/**")
         bus.declare_alive(str(robot))  # after the subscribers: whoever sees it can reach them
-        node.wait_for_peers({"plant"} | {str(i) for i in proc.agent.neighbours}, ready_timeout, proc.handle)
+        node.wait_for_peers({"plant"} | {str(i) for i in proc.agent.neighbours}, ready_timeout, proc.take_in)
         bus.declare_alive(f"{robot}/ready")
         proc.run()
     return 0

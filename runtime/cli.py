@@ -61,10 +61,18 @@ FLAGS = (
          int, "N"),
     Flag("formation", "formation.pattern", "named formation pattern", str, choices=PATTERNS),
     Flag("graph", "graph.kind", "neighbour graph", str, choices=GRAPHS),
-    Flag("mode", "network.mode", "exchange mode: sync (wait for every neighbour's particle, bounded by the "
-         "timeout), async (never wait), realtime (wall-clock plant)", str, choices=MODES),
+    Flag("mode", "network.mode", "sync (default): the exchange in simulated time, delays and bandwidth change "
+         "what the robots know, not how long the run takes, and both runtimes give the same run; the wall-clock "
+         "modes (distributed runtime): async (never wait, take what has arrived), realtime (wall-clock plant, "
+         "agents stop at their compute budget)", str, choices=MODES),
     Flag("exchange-timeout", "network.exchange_timeout",
-         "sync: the longest wait for a neighbour's particle of a generation, s (default 0.5)", metavar="S"),
+         "the longest wait, s, for a neighbour's particle that is due (a dead or frozen neighbour; default 0.5)",
+         metavar="S"),
+    Flag("generation-time", "network.generation_time", "sync: simulated time one generation of one agent "
+         "takes, ms (default 0.5: 100 generations in half the 0.1 s control period)", metavar="MS", scale=1e-3),
+    Flag("budget", "network.compute_budget", "the agents' compute budget per tick, ms: simulated in sync mode "
+         "(default the control period; a swarm stops, anytime, after the generations that fit), wall-clock in "
+         "realtime mode (default 0.8 dt / speed)", metavar="MS", scale=1e-3),
     Flag("control-timeout", "network.control_timeout",
          "the plant's longest wait for a robot's control before it applies the fallback, s (default 5)",
          metavar="S"),
@@ -76,6 +84,11 @@ FLAGS = (
          "uniform on [0, jitter], |N(0, jitter)|, or exponential of mean jitter", str,
          choices=JITTER_DISTRIBUTIONS, group=FAULTS),
     Flag("drop", "network.faults.drop", "independent loss probability per message", metavar="P", group=FAULTS),
+    Flag("bandwidth", "network.faults.bandwidth", "capacity of every robot-to-robot link, kbit/s (default inf: "
+         "unlimited); a best takes its bytes x 8 / bandwidth to send, and waits behind those before it",
+         metavar="KBIT", group=FAULTS),
+    Flag("queue", "network.faults.queue", "bests that may wait for a busy link; one more is dropped as overflow "
+         "(default: unlimited)", int, "N", group=FAULTS),
     Flag("burst", "network.faults.burst",
          "Gilbert-Elliott burst loss: good->bad and bad->good probabilities per message",
          metavar=("P_ENTER", "P_EXIT"), nargs=2, group=FAULTS),
@@ -87,9 +100,6 @@ FLAGS = (
     Flag("restart", "network.restart", "start robot ROBOT's agent again at simulated time T s (repeatable)",
          str, "ROBOT@T", repeat=True, group=FAILURES),
     Flag("speed", "network.speed", "realtime mode: wall-clock speed-up of the plant (default 1)", metavar="X",
-         group=FAILURES),
-    Flag("compute-budget", "network.compute_budget",
-         "realtime mode: agents' compute budget per tick, s (default 0.8 dt / speed)", metavar="S",
          group=FAILURES),
 )
 FLAG_OF_FIELD = {f.field: f for f in FLAGS}
@@ -189,5 +199,13 @@ def summary_table(s: dict) -> str:
         lines.append(f"  {label:18}{f(e['initial']):>10}{f(e['max']):>10}{f(e['mean_last_half']):>15}{f(e['final']):>10}")
     if "messages" in s:
         m = s["messages"]
-        lines.append("  messages " + "  ".join(f"{k} {v}" for k, v in m.items() if isinstance(v, int)))
+        lines.append("  messages " + "  ".join(f"{k} {m[k]}" for k in ("sent", "received", "dropped", "overflow",
+                                                                      "missed", "rejected") if k in m))
+        rates = [link["kbit_s"] for link in m.get("links", {}).values() if link.get("kbit_s") is not None]
+        if rates:
+            lines.append(f"  bytes sent {m['bytes']}  load per link {min(rates):.4g}-{max(rates):.4g} kbit/s")
+    g = s.get("generations")
+    if g and g["budget_stops"]:
+        lines.append(f"  generations per tick {g['mean']:.4g} (min {g['min']}); stopped by the budget "
+                     f"{g['budget_stops']} times")
     return "\n".join(lines)

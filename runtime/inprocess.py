@@ -1,9 +1,10 @@
 """The in-process runtime: every agent and the plant in one process, over a LocalBus.
 
 The same messages flow as in the distributed runtime (state, best, control, telemetry,
-metrics); in `sync` mode every agent runs generation l before any reads its
-neighbours' bests of l, which is what the distributed lockstep exchange converges to.
-Fast and deterministic: the reference the distributed runtime is compared against.
+metrics). The exchange runs in simulated time (`sync` mode, broker_free_sim/timing.py):
+the agents' rounds in time order, each agent handed the bests that have arrived by its
+round. Fast and deterministic: the reference the distributed runtime is compared against.
+The wall-clock modes (async, realtime) need the distributed runtime.
 """
 
 from __future__ import annotations
@@ -17,20 +18,22 @@ from agents.agent import Agent, run_steps
 from agents.central import CentralController, GapMeter, JointProblem
 from agents.central import controls as central_controls
 from broker_free_sim.bus import LocalBus
-from broker_free_sim.exchange import Inbox, telemetry
-from broker_free_sim.faults import FailureSchedule, lag_generations, link_model
+from broker_free_sim.codec import wire_size
+from broker_free_sim.faults import FailureSchedule, link_model
+from broker_free_sim.inbox import Inbox, telemetry
 from broker_free_sim.messages import Control, Telemetry
 from broker_free_sim.plant import Plant
 from broker_free_sim.runlog import RunLog, TelemetryLog, summary, write_outputs
 from broker_free_sim.scenario import Scenario
+from broker_free_sim.timing import Timing
 from runtime.cli import Progress, summary_table
 
 
 class InProcessRun:
     def __init__(self, scenario: Scenario, bus: LocalBus | None = None, stream_to: Path | None = None):
         net = scenario.network
-        if net.mode == "realtime":
-            raise ValueError("realtime mode runs on the wall clock: use the distributed runtime")
+        if net.mode != "sync":
+            raise ValueError(f"{net.mode} mode runs on the wall clock: use the distributed runtime")
         self.scenario = scenario
         self.bus = bus or LocalBus()
         self.plant = Plant(scenario, GapMeter(scenario) if scenario.gap_every else None)
@@ -38,11 +41,9 @@ class InProcessRun:
         self.agents = [Agent(scenario, j) for j in range(scenario.robots)] if self.central is None else []
         self.log = RunLog(scenario, stream_to)
         self.step_times: list[float] = []
-        self.sync = net.mode == "sync"
-        self.clock = 0  # generations run so far, plus one per tick (its warm start): the in-process unit of time
-        self.generation = 0  # of the last round
-        self.inbox = [Inbox(j, a.neighbours, link_model(net.faults, scenario.seed),
-                            lambda d: lag_generations(d, net.generation_time)) for j, a in enumerate(self.agents)]
+        self.timing = Timing(scenario)
+        self.inbox = [Inbox(j, a.neighbours, self.timing, link_model(net.faults, scenario.seed))
+                      for j, a in enumerate(self.agents)]
         if self.central is not None and (net.kill or net.restart or not net.faults.is_null):
             raise ValueError(f"controller {scenario.controller}: one controller for all robots has no links and "
                              "no agents to fail; faults, kills and restarts need the cpso controller")
@@ -53,13 +54,18 @@ class InProcessRun:
                 self.bus.subscribe(f"best/{i}", self._offer_to(self.inbox[j]))
         self.bus.subscribe("state/*", lambda s: self.states.__setitem__(s.robot, s))
         self.bus.subscribe("control/*", lambda c: self.controls.__setitem__(c.robot, c))
-        self.telemetry = TelemetryLog()
+        self.telemetry = TelemetryLog(scenario.swarm.generations if self.central is None else None)
         self.bus.subscribe("telemetry/*", self.telemetry.add)
         self.active = [True] * scenario.robots
         self.failures = FailureSchedule(net)
 
     def _offer_to(self, inbox: Inbox):
-        return lambda msg: inbox.offer(msg, self.clock, self.plant.t)
+        round_time = self.timing.round_time
+        return lambda msg: inbox.offer(msg, wire_size(msg), round_time(msg.robot, msg.tick, msg.generation))
+
+    def round_time(self, best) -> int:
+        """Simulated ns of the round in which `best` is published."""
+        return self.timing.round_time(best.robot, best.tick, best.generation)
 
     def fail(self, what: str, j: int) -> bool:
         """A killed agent stops taking part; a restarted one comes back as a fresh agent
@@ -73,19 +79,11 @@ class InProcessRun:
         return False
 
     def exchange(self, bests: dict) -> dict:
-        """One round: publish every best, then give each agent what its inbox holds for it."""
+        """One round time: publish every best of it, then give each agent what has arrived by then."""
         for best in bests.values():
             self.bus.publish(best)
-        generation = next(iter(bests.values())).generation  # the same for every agent: they run in lockstep
-        self.clock += 1 if generation == 0 else generation - self.generation  # generations since the last round
-        self.generation = generation
-        received = {}
-        for j, best in bests.items():
-            inbox = self.inbox[j]
-            # sync: the receiver would wait for every held (delayed) particle of this generation
-            inbox.release(float("inf") if self.sync else self.clock)
-            received[j] = None if best.final else inbox.take((best.tick, best.generation))
-        return received
+        return {j: None if best.final else self.inbox[j].take((best.tick, best.generation), self.round_time(best))
+                for j, best in bests.items()}
 
     def tick(self):
         """One control step of every robot, then one plant step; the tick's record."""
@@ -98,7 +96,7 @@ class InProcessRun:
             self.central_step(k)
         else:
             steps = {j: a.control_step(k, self.states[j].pose) for j, a in enumerate(self.agents) if self.active[j]}
-            for j, control in run_steps(steps, self.exchange).items():
+            for j, control in run_steps(steps, self.exchange, self.round_time).items():
                 bus.publish(control)
                 bus.publish(telemetry(self.agents[j].report(k), self.inbox[j]))
         record = plant.advance(self.controls)
@@ -146,7 +144,8 @@ def run_inprocess(scenario: Scenario, out_dir: Path, quiet: bool = False, record
     finally:
         progress.close()
         result = summary(run.log, "inprocess", time.perf_counter() - t0, run.step_times,
-                         messages=run.telemetry.messages(), fallback_ticks=int(run.plant.fallback_ticks.sum()),
+                         messages=run.telemetry.messages(run.plant.t), generations=run.telemetry.generations(),
+                         fallback_ticks=int(run.plant.fallback_ticks.sum()),
                          agent_events=run.failures.events)
         write_outputs(out_dir, run.log, result)
         if recorder is not None:

@@ -11,7 +11,7 @@ import time
 from pathlib import Path
 
 from broker_free_sim.messages import Metrics
-from runtime.node import Node
+from runtime.node import Liveliness, Message, Node
 from viz.recording import Recorder
 
 
@@ -20,22 +20,22 @@ def run_logger(scenario, run_id: str, listen, connect, ready_timeout: float, rec
     record.parent.mkdir(parents=True, exist_ok=True)
     recorder = Recorder(scenario, record, run_id)
     lost: dict[str, int] = {}  # robots whose token went, and the tick then: a loss only if the run goes on
+    running = False  # from the run's start on, agents that come and go are logged
 
-    def log(key, msg):
-        recorder.log_message(msg)
-        if isinstance(msg, Metrics):
-            for name, tick in [(n, k) for n, k in lost.items() if msg.tick > k]:
-                recorder.warn(f"robot {name} lost at tick {tick}", tick)
-                del lost[name]
-
-    def on_alive(name: str, alive: bool):
-        if not name.isdigit():
-            return
-        if alive:
-            if lost.pop(name, None) is not None or recorder.last_tick > 0:  # back, or late: not a start-up join
-                recorder.info(f"robot {name} joined at tick {recorder.last_tick}")
-        else:  # at the end of a run, or on Ctrl-C, every agent goes: no tick follows, no warning
-            lost[name] = recorder.last_tick
+    def log(ev):
+        if isinstance(ev, Message):
+            msg = ev.msg
+            recorder.log_message(msg)
+            if isinstance(msg, Metrics):
+                for name, tick in [(n, k) for n, k in lost.items() if msg.tick > k]:
+                    recorder.warn(f"robot {name} lost at tick {tick}", tick)
+                    del lost[name]
+        elif isinstance(ev, Liveliness) and running and ev.name.isdigit():
+            if ev.alive:
+                if lost.pop(ev.name, None) is not None or recorder.last_tick > 0:  # back, or late: not a start-up join
+                    recorder.info(f"robot {ev.name} joined at tick {recorder.last_tick}")
+            else:  # at the end of a run, or on Ctrl-C, every agent goes: no tick follows, no warning
+                lost[ev.name] = recorder.last_tick
 
     try:
         with Node(scenario, run_id, listen, connect, credentials) as node:
@@ -45,9 +45,9 @@ def run_logger(scenario, run_id: str, listen, connect, ready_timeout: float, rec
             node.bus.declare_alive("logger")
             node.wait_for_peers({"plant"}, ready_timeout, log)
             node.bus.declare_alive("logger/ready")
-            node.on_alive = on_alive  # the joins before tick 0 are no events
-            node.pump_until(log, lambda: "plant" not in node.alive)
-            node.pump_until(log, deadline=time.monotonic() + 0.5)  # telemetry of the last tick may trail the plant
+            running = True  # the joins before tick 0 are no events
+            node.take_until(log, lambda: "plant" not in node.alive)
+            node.take_until(log, deadline=time.monotonic() + 0.5)  # telemetry of the last tick may trail the plant
             if node.rejects.count:
                 recorder.warn(f"logger rejected {node.rejects.count} malformed message(s)")
     finally:

@@ -1,8 +1,10 @@
-"""What every distributed process shares: its Zenoh session, the wait for messages and
-peers, and decoding of untrusted messages.
+"""What every distributed process shares: its Zenoh session, the inbound events (messages,
+decoded from untrusted bytes, and peers coming and going), and the wait for them.
 
 A process opens its session with `with Node(...) as node:` so the session is closed on
 every path: a subscriber still declared at interpreter exit hangs the process forever.
+Each process reads its events in its own loop, `node.receive(timeout, expect)` or
+`node.take_until(handle, done, deadline, expect)`: nothing arrives behind its back.
 """
 
 from __future__ import annotations
@@ -10,6 +12,7 @@ from __future__ import annotations
 import logging
 import math
 import time
+from dataclasses import dataclass
 from typing import Callable
 
 import zenoh
@@ -26,11 +29,25 @@ class PeersMissing(RuntimeError):
     """The peers a process needs did not show up in time."""
 
 
-class Node:
-    """A Zenoh peer in run `run_id`: decodes inbound messages and tracks who is alive.
+@dataclass(frozen=True, slots=True)
+class Message:
+    """A valid message off the transport: its run-relative key, the message, its payload size."""
 
-    `on_alive(name, alive)`, when set, is called as liveliness tokens come and go.
-    """
+    key: str
+    msg: object
+    size: int
+
+
+@dataclass(frozen=True, slots=True)
+class Liveliness:
+    """A peer's liveliness token appeared (alive) or went (not alive): `name` under alive/."""
+
+    name: str
+    alive: bool
+
+
+class Node:
+    """A Zenoh peer in run `run_id`: decodes inbound messages and tracks who is alive."""
 
     def __init__(self, scenario, run_id: str, listen: str | None, connect, credentials=None, lease_ms: int = 1000):
         """credentials: this role's (runtime.credentials); None: an unauthenticated peer (--insecure)."""
@@ -38,10 +55,9 @@ class Node:
         self.authenticated = credentials is not None
         access = None if credentials is None else access_control(run_id, scenario.neighbours)
         self.config = zenoh_config(listen, connect, lease_ms, credentials, access)
-        self.decoder = codec.Decoder.for_scenario(scenario, run_id)
+        self.decoder = codec.Decoder.for_scenario(scenario)
         self.rejects = codec.RejectLog()
         self.alive: set[str] = set()
-        self.on_alive: Callable[[str, bool], None] | None = None
         self.spent = {"publish_s": 0.0, "decode_s": 0.0}  # time in publish() and in decoding, since reset
         self.session = None
         self.bus: ZenohBus | None = None
@@ -60,63 +76,57 @@ class Node:
 
     def publish(self, msg) -> None:
         t0 = time.perf_counter()
-        self.bus.publish(msg.key(), codec.encode(msg, self.run_id))
+        self.bus.publish(msg.key(), codec.encode(msg))
         self.spent["publish_s"] += time.perf_counter() - t0
 
-    def pump(self, handle, timeout: float, prefer: str | None = None) -> bool:
-        """Wait up to `timeout` s (0: no wait) for the next event: hand a valid message to
-        handle(key, msg), note a liveliness change; a malformed message is counted, logged
-        (rate-limited) and dropped. `prefer`: the subscribed key a wait blocks on (the one
-        expected next). Whether there was an event."""
-        ev = self.bus.get(timeout, prefer)
-        if ev is None:
-            return False
-        kind, key, payload = ev
-        if kind == ALIVE:
-            (self.alive.add if payload else self.alive.discard)(key)
-            if self.on_alive is not None:
-                self.on_alive(key, payload)
-            return True
-        t0 = time.perf_counter()
-        msg = self.decoder.try_decode(payload, self.rejects, key)
-        self.spent["decode_s"] += time.perf_counter() - t0
-        if msg is not None:
-            handle(key, msg)
-        return True
+    def receive(self, timeout: float, expect: str | None = None) -> Message | Liveliness | None:
+        """The next inbound event, waiting up to `timeout` s (0: only one already queued);
+        None if none came (or the wait was woken). `expect`: the subscribed key the wait
+        blocks on, the one expected next. A malformed message is counted, logged
+        (rate-limited) and skipped; a liveliness change is noted in `alive` first."""
+        deadline = time.monotonic() + timeout
+        while True:
+            ev = self.bus.get(max(0.0, deadline - time.monotonic()), expect)
+            if ev is None:
+                return None
+            kind, key, payload = ev
+            if kind == ALIVE:
+                (self.alive.add if payload else self.alive.discard)(key)
+                return Liveliness(key, payload)
+            t0 = time.perf_counter()
+            msg = self.decoder.try_decode(payload, self.rejects, key)
+            self.spent["decode_s"] += time.perf_counter() - t0
+            if msg is not None:
+                return Message(key, msg, len(payload))
+
+    def take_until(self, handle: Callable, done: Callable[[], bool] | None = None, deadline: float = math.inf,
+                   expect: str | None = None) -> bool:
+        """Hand every inbound event to handle(event) until done() or the deadline
+        (time.monotonic() s); whether done."""
+        while True:
+            if done is not None and done():
+                return True
+            left = deadline - time.monotonic()
+            if left <= 0:
+                return False
+            ev = self.receive(min(left, MAX_WAIT_S), expect)
+            if ev is not None:
+                handle(ev)
+
+    def take_queued(self, handle: Callable) -> None:
+        """Hand every event already queued to handle(event), without waiting."""
+        while (ev := self.receive(0)) is not None:
+            handle(ev)
 
     def take_spent(self) -> dict:
         """The time in publish() and in decoding since the last call, and reset it."""
         spent, self.spent = self.spent, dict.fromkeys(self.spent, 0.0)
         return spent
 
-    def pump_until(self, handle, done: Callable[[], bool] | None = None, deadline: float = math.inf,
-                   wake: Callable[[float], float | None] | None = None,
-                   prefer: Callable[[], str | None] | None = None) -> bool:
-        """Take events (see `pump`) until done() or the deadline (time.monotonic() s); whether done.
-
-        wake(now), if given, runs before every check and returns the next time it must run
-        again (the release of a delayed message), or None. prefer(), if given, names the
-        key expected next.
-        """
-        while True:
-            now = time.monotonic()
-            due = wake(now) if wake is not None else None
-            if done is not None and done():
-                return True
-            if now >= deadline:
-                return False
-            until = deadline if due is None else min(deadline, due)
-            self.pump(handle, min(until - now, MAX_WAIT_S), prefer() if prefer is not None else None)
-
-    def drain(self, handle) -> None:
-        """Take every event already queued, without waiting."""
-        while self.pump(handle, 0):
-            pass
-
-    def wait_for_peers(self, names, timeout: float, handle=None) -> None:
-        """Block until every name in `names` has a liveliness token, or raise PeersMissing."""
+    def wait_for_peers(self, names, timeout: float, handle: Callable | None = None) -> None:
+        """Block until every name in `names` has a liveliness token, or raise PeersMissing;
+        the events meanwhile go to handle(event)."""
         names = set(names)
-        if not self.pump_until(handle or (lambda key, msg: None), lambda: names <= self.alive,
-                               time.monotonic() + timeout):
+        if not self.take_until(handle or (lambda ev: None), lambda: names <= self.alive, time.monotonic() + timeout):
             missing = ", ".join(sorted(names - self.alive))
             raise PeersMissing(f"peers not seen within {timeout:g} s: {missing}")

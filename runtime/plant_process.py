@@ -17,7 +17,7 @@ from broker_free_sim.messages import Control, Telemetry
 from broker_free_sim.plant import Plant
 from broker_free_sim.runlog import RunLog, TelemetryLog, percentiles_ms, summary, write_outputs
 from runtime.cli import Progress
-from runtime.node import Node, log
+from runtime.node import Liveliness, Message, Node, log
 
 
 class PlantProcess:
@@ -27,7 +27,7 @@ class PlantProcess:
         self.node, self.scenario = node, sc
         self.plant = Plant(sc, GapMeter(sc) if sc.gap_every else None)  # gaps: measured here, between ticks
         self.log = RunLog(sc, stream_to=out_dir / "metrics.csv")
-        self.telemetry = TelemetryLog()
+        self.telemetry = TelemetryLog(sc.swarm.generations)
         self.controls: dict[int, Control] = {}
         self.step_times: list[float] = []
         self.realtime = sc.network.mode == "realtime"
@@ -36,19 +36,21 @@ class PlantProcess:
         self.deadline_misses = 0
         self.supervisor = supervisor
         self.failures = FailureSchedule(sc.network)
+        self.running = False  # from tick 0 on, agents that come and go are agent events
 
-    def handle(self, key: str, msg) -> None:
-        if isinstance(msg, Control):
-            held = self.controls.get(msg.robot)
-            if held is None or msg.tick >= held.tick:
-                self.controls[msg.robot] = msg
-        elif isinstance(msg, Telemetry):
-            self.telemetry.add(msg)
-
-    def on_alive(self, name: str, alive: bool) -> None:
-        """An agent that joins or is lost while the run goes on is an agent event."""
-        if name.isdigit():
-            self.failures.note(int(name), "joined" if alive else "lost", self.plant.tick, self.plant.t)
+    def take_in(self, ev) -> None:
+        """Controls (the newest per robot) and telemetry; an agent that joins or is lost
+        while the run goes on is an agent event."""
+        if isinstance(ev, Message):
+            msg = ev.msg
+            if isinstance(msg, Control):
+                held = self.controls.get(msg.robot)
+                if held is None or msg.tick >= held.tick:
+                    self.controls[msg.robot] = msg
+            elif isinstance(msg, Telemetry):
+                self.telemetry.add(msg)
+        elif isinstance(ev, Liveliness) and self.running and ev.name.isdigit():
+            self.failures.note(int(ev.name), "joined" if ev.alive else "lost", self.plant.tick, self.plant.t)
 
     def missing_controls(self, tick: int, robots) -> list[int]:
         """Of `robots` (those ready when the tick's state went out), the live ones whose
@@ -69,14 +71,13 @@ class PlantProcess:
         node, plant, k = self.node, self.plant, self.plant.tick
         self.failures.run(k, plant.t, self.fail)
         if self.realtime:  # tick k starts at t_start + k period
-            node.pump_until(self.handle, deadline=self.t_start + k * self.period)
+            node.take_until(self.take_in, deadline=self.t_start + k * self.period)
         t0 = time.monotonic()
         waited = [j for j in range(self.scenario.robots) if f"{j}/ready" in node.alive]
         for s in plant.states():
             node.publish(s)
         deadline = t0 + (self.period if self.realtime else self.scenario.network.control_timeout)
-        node.pump_until(self.handle, lambda: not self.missing_controls(k, waited), deadline,
-                        prefer=lambda: "control/*")
+        node.take_until(self.take_in, lambda: not self.missing_controls(k, waited), deadline, expect="control/*")
         if self.realtime:
             self.deadline_misses += len(self.missing_controls(k, waited))
         record = plant.advance(self.controls)
@@ -88,7 +89,7 @@ class PlantProcess:
     def collect_last_telemetry(self, wait_s: float = 1.0) -> None:
         """The agents report a tick's telemetry after its control: give them a moment."""
         last = self.plant.tick - 1
-        self.node.pump_until(self.handle, lambda: all(
+        self.node.take_until(self.take_in, lambda: all(
             self.telemetry.ticks_seen.get(j, -1) >= last for j in range(self.scenario.robots)
             if str(j) in self.node.alive), time.monotonic() + wait_s)
 
@@ -98,7 +99,7 @@ class PlantProcess:
         for name, values in t.times.items():  # compute, wait, publish, decode: per agent and tick
             step[name.removesuffix("_s")] = percentiles_ms(values)
         return summary(self.log, "distributed", wall_s, self.step_times, step_time_ms=step,
-                       messages=t.messages(self.node.rejects.count),
+                       messages=t.messages(self.plant.t, self.node.rejects.count), generations=t.generations(),
                        fallback_ticks=int(self.plant.fallback_ticks.sum()),
                        deadline_misses=self.deadline_misses, agent_events=self.failures.events,
                        authenticated=self.node.authenticated)
@@ -118,8 +119,8 @@ def run_plant(scenario, run_id: str, listen, connect, out_dir: Path, ready_timeo
         progress = Progress(scenario.ticks, enabled=not quiet, label=f"{scenario.name} (distributed)")
         t0 = time.monotonic()
         try:
-            node.wait_for_peers(peers, ready_timeout, proc.handle)
-            node.on_alive = proc.on_alive  # the joins before tick 0 are no events
+            node.wait_for_peers(peers, ready_timeout, proc.take_in)
+            proc.running = True  # the joins before tick 0 are no events
             t0 = proc.t_start = time.monotonic()
             while not proc.plant.done:
                 progress.tick(proc.tick())

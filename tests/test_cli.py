@@ -39,7 +39,8 @@ def test_every_flag_sets_a_field_the_scenario_knows():
             "exchange-every": "3", "robots": "4",
             "formation": "line", "graph": "ring", "mode": "async", "exchange-timeout": "2", "control-timeout": "3",
             "delay": "1", "jitter": "1", "jitter-distribution": "normal", "drop": "0.2", "burst": ["0.1", "0.5"],
-            "partition": "0|1@0-1", "kill": "1@2", "restart": "1@3", "speed": "2", "compute-budget": "0.05"}
+            "partition": "0|1@0-1", "kill": "1@2", "restart": "1@3", "speed": "2", "budget": "50",
+            "generation-time": "2", "bandwidth": "250", "queue": "4"}
     assert set(good) == {f.name for f in cli.FLAGS}
     argv = [x for name, v in good.items() for x in [f"--{name}", *([v] if isinstance(v, str) else v)]]
     sc = scenario.load(None, cli.overrides(parse(*argv)))
@@ -48,8 +49,9 @@ def test_every_flag_sets_a_field_the_scenario_knows():
             sc.swarm.exchange_every, sc.robots) == (3.0, "cpso", 7, 4, 5, 6, 3, 4)
     assert (sc.formation_name, sc.graph_name, net.mode, net.exchange_timeout, net.control_timeout) == (
         "line", "ring", "async", 2.0, 3.0)
-    assert net.faults.default == LinkParams(0.001, 0.001, "normal", 0.2, (0.1, 0.5))
-    assert (net.kill, net.restart, net.speed, net.compute_budget) == (((1, 2.0),), ((1, 3.0),), 2.0, 0.05)
+    assert net.faults.default == LinkParams(0.001, 0.001, "normal", 0.2, (0.1, 0.5), 250.0, 4)
+    assert (net.kill, net.restart, net.speed, net.compute_budget, net.generation_time) == (
+        ((1, 2.0),), ((1, 3.0),), 2.0, 0.05, 0.002)
 
 
 def test_a_new_robot_count_drops_the_per_robot_lists():
@@ -72,6 +74,11 @@ def test_a_new_robot_count_drops_the_per_robot_lists():
     (["--restart", "1@-2"], "network.restart[0]", "--restart"),
     (["--restart", "1@x"], "network.restart[0]", "--restart"),
     (["--gap-every", "-1"], "gap_every", "--gap-every"),
+    (["--bandwidth", "0"], "network.faults.bandwidth", "--bandwidth"),
+    (["--queue", "-1"], "network.faults.queue", "--queue"),
+    (["--budget", "200"], "network.compute_budget", "--budget"),  # sync: at most the 100 ms control period
+    (["--generation-time", "0"], "network.generation_time", "--generation-time"),
+    (["--generation-time", "150"], "network.generation_time", "--generation-time"),  # one must fit the budget
 ])
 def test_a_bad_flag_exits_2_naming_its_field_and_the_flag(tmp_path, capsys, argv, field, flag):
     assert launch.main(["--inprocess", *argv, "--out", str(tmp_path / "out")]) == 2
@@ -92,6 +99,7 @@ def test_a_bad_field_in_the_file_names_no_flag(tmp_path, capsys):
     (["--inprocess", "--controller", "central-magic"], "invalid choice: 'central-magic'"),
     (["--controller", "central-opt"], "run it with --inprocess"),
     (["--inprocess", "--controller", "central-pso", "--drop", "0.1"], "faults, --kill and --restart need"),
+    (["--inprocess", "--mode", "async"], "async mode runs on the wall clock"),
 ])
 def test_a_controller_that_cannot_run_so_exits_2(tmp_path, capsys, argv, says):
     with pytest.raises(SystemExit) as e:

@@ -16,18 +16,17 @@ import pytest
 from broker_free_sim import messages as msgs
 from broker_free_sim import scenario
 from broker_free_sim.bus import LocalBus
-from broker_free_sim.codec import MAX_MESSAGE_BYTES, DecodeError, Decoder, RejectLog, encode
+from broker_free_sim.codec import MAX_MESSAGE_BYTES, DecodeError, Decoder, RejectLog, encode, wire_size
 from broker_free_sim.messages import KINDS, Best, Control, Metrics, State, Telemetry
 from runtime.inprocess import InProcessRun
 
-RUN = "run-7f3a"
 ROBOTS, PLAN_LEN, GENERATIONS, PARTICLES, V_MAX, OMEGA_MAX = 3, 18, 100, 100, 10.0, math.pi
 NAN_PAYLOAD = struct.unpack("<d", struct.pack("<Q", 0x7FF8_0000_0000_BEEF))[0]  # a NaN with a payload
 
 
 @pytest.fixture
 def decoder():
-    return Decoder(RUN, ROBOTS, PLAN_LEN, GENERATIONS, PARTICLES, V_MAX, OMEGA_MAX)
+    return Decoder(ROBOTS, PLAN_LEN, GENERATIONS, PARTICLES, V_MAX, OMEGA_MAX)
 
 
 def a_plan(rng=None) -> np.ndarray:
@@ -52,7 +51,8 @@ def messages() -> dict[str, object]:
         "control": Control(2, 9, V_MAX, -OMEGA_MAX, a_plan(), 3.25, predictions()),
         "telemetry": Telemetry(1, 4, np.array([3.0, 2.0, 1.5]), np.array([0.5, 0.25, -0.0]), 0.0125, 0.003,
                                sent=21, rejected=2, neighbours=i8(0, 2), received=i8(20, 19), dropped=i8(0, 1),
-                               late=i8(1, 0), missed=i8(0, 1), age=i8(0, -1),
+                               overflow=i8(1, 0), missed=i8(0, 1), bytes=i8(5640, 5362),
+                               bytes_received=i8(5640, 5100), age=i8(0, -1),
                                endpoints=np.array([[0.1, 0.2], [-0.0, 5.0], [1e300, -1e-300]])),
         "telemetry_empty": Telemetry(0, 0, np.zeros(0), np.zeros(0), 0.0, 0.0),
         "metrics": Metrics(12, 1.2, 0.007, 0.016, 0.25, np.array([0.0, 1e-3, math.nan, 2.0, -0.0, 5e-5]),
@@ -86,7 +86,7 @@ def assert_identical(a, b):
 
 
 def raw_of(msg) -> dict:
-    return msgpack.unpackb(encode(msg, RUN))
+    return msgpack.unpackb(encode(msg))
 
 
 def pack(d) -> bytes:
@@ -99,7 +99,7 @@ def pack(d) -> bytes:
 @pytest.mark.parametrize("name", list(messages()))
 def test_every_kind_round_trips_bit_for_bit(decoder, name):
     msg = messages()[name]
-    out = decoder.decode(encode(msg, RUN), msg.key())
+    out = decoder.decode(encode(msg), msg.key())
     assert_identical(out, msg)
     for f in fields(out):
         value = getattr(out, f.name)
@@ -110,8 +110,8 @@ def test_every_kind_round_trips_bit_for_bit(decoder, name):
 def test_wire_keys_are_the_header_and_the_field_names():
     for msg in messages().values():
         h = raw_of(msg)
-        assert list(h) == ["schema", "kind", "run"] + [f.name for f in fields(msg)]
-        assert (h["schema"], h["kind"], h["run"]) == (msgs.SCHEMA_VERSION, type(msg).__name__.lower(), RUN)
+        assert list(h) == ["schema", "kind"] + [f.name for f in fields(msg)]
+        assert (h["schema"], h["kind"]) == (msgs.SCHEMA_VERSION, type(msg).__name__.lower())
     best, state = messages()["best_last"], messages()["state"]
     h = raw_of(best)
     assert (h["robot"], h["tick"], h["generation"], h["seq"], h["final"]) == (0, 3, GENERATIONS, 2**40, True)
@@ -119,44 +119,56 @@ def test_wire_keys_are_the_header_and_the_field_names():
 
 
 def test_link_counts_are_telemetrys_counters():
-    assert msgs.LINK_COUNTS == ("received", "dropped", "late", "missed")
+    assert msgs.LINK_COUNTS == ("received", "dropped", "overflow", "missed", "bytes", "bytes_received")
+
+
+def test_wire_size_is_the_encoded_length_of_every_message():
+    rng = np.random.default_rng(5)
+    for msg in messages().values():
+        assert wire_size(msg) == len(encode(msg)), msg
+    for _ in range(300):  # ints of every msgpack width, in each int field of a best
+        robot, tick, gen, seq = (int(x) for x in rng.choice([0, 127, 128, 255, 256, 65535, 65536, 2**32 - 1, 2**32,
+                                                              2**40], 4))
+        best = Best(min(robot, 2), tick, min(gen, GENERATIONS), np.zeros(3), a_plan(rng), 0.5, bool(seq % 2), seq)
+        assert wire_size(best) == len(encode(best))
 
 
 def test_a_message_must_come_on_its_own_key(decoder):
-    data = encode(messages()["best_last"], RUN)  # robot 0's best
+    data = encode(messages()["best_last"])  # robot 0's best
     assert decoder.decode(data, "best/0").robot == 0
     for key in ("best/1", "control/0", "state/0", "metrics"):
         with pytest.raises(DecodeError, match="sent on"):
             decoder.decode(data, key)
-    assert decoder.decode(encode(messages()["metrics"], RUN), "metrics").tick == 12
+    assert decoder.decode(encode(messages()["metrics"]), "metrics").tick == 12
     with pytest.raises(DecodeError, match="sent on"):
-        decoder.decode(encode(messages()["state"], RUN), "state/1")  # robot 2's state
+        decoder.decode(encode(messages()["state"]), "state/1")  # robot 2's state
 
 
 def test_nan_payload_and_signed_zero_survive(decoder):
     msg = Best(1, 3, 0, np.array([-0.0, 0.0, 1.0]), np.full(PLAN_LEN, -0.0), NAN_PAYLOAD)
-    assert_identical(decoder.decode(encode(msg, RUN)), msg)
+    assert_identical(decoder.decode(encode(msg)), msg)
 
 
 def test_encode_converts_numpy_scalars_lists_and_narrow_dtypes(decoder):
     msg = Telemetry(np.int64(1), np.int32(4), [1.0, 0.5], np.array([0.1, 0.2], np.float32), np.float64(0.01), 0.0,
                     neighbours=np.array([0], np.int32), received=[3], dropped=np.array([0], np.uint8),
-                    late=np.array([False]), missed=[0], age=[0])
-    out = decoder.decode(encode(msg, RUN))
+                    overflow=np.array([False]), missed=[0], bytes=[270], bytes_received=np.array([270], np.int16),
+                    age=[0])
+    out = decoder.decode(encode(msg))
     assert out.robot == 1 and out.tick == 4 and out.best_cost.tolist() == [1.0, 0.5]
     assert out.spread.dtype == np.float64 and out.spread.tolist() == np.array([0.1, 0.2], np.float32).tolist()
-    assert out.late.dtype == np.int64 and out.late.tolist() == [0]
-    empty = decoder.decode(encode(replace(msg, neighbours=[], received=[], dropped=[], late=[], missed=[], age=[]),
-                                  RUN))
+    assert out.overflow.dtype == np.int64 and out.overflow.tolist() == [0]
+    empty = decoder.decode(encode(replace(msg, neighbours=[], received=[], dropped=[], overflow=[], missed=[], bytes=[],
+                                                 bytes_received=[], age=[])))
     assert empty.neighbours.dtype == np.int64 and empty.neighbours.shape == (0,)
     with pytest.raises(TypeError):  # a float array where ints belong is a bug, not a conversion
-        encode(replace(msg, received=np.array([3.5])), RUN)
+        encode(replace(msg, received=np.array([3.5])))
     with pytest.raises(TypeError):
-        encode("not a message", RUN)
+        encode("not a message")
 
 
 def test_decoder_for_scenario_takes_the_limits_of_the_scenario(paper):
-    d = Decoder.for_scenario(paper, RUN)
+    d = Decoder.for_scenario(paper)
     assert (d.robots, d.plan_len, d.generations, d.particles, d.v_max, d.omega_max) == (
         paper.robots, 2 * (paper.mpc.horizon - 1), paper.swarm.generations, paper.swarm.particles,
         paper.mpc.v_max, paper.mpc.omega_max)
@@ -167,10 +179,10 @@ def test_every_message_of_an_inprocess_run_decodes_to_itself():
     bus, sent = LocalBus(), []
     bus.subscribe("**", sent.append)
     InProcessRun(sc, bus).run()
-    decoder = Decoder.for_scenario(sc, RUN)
+    decoder = Decoder.for_scenario(sc)
     assert {type(m) for m in sent} == set(KINDS.values())
     for m in sent:
-        assert_identical(decoder.decode(encode(m, RUN), m.key()), m)
+        assert_identical(decoder.decode(encode(m), m.key()), m)
 
 
 # ---------------------------------------------------------------- malformed input
@@ -194,7 +206,7 @@ def array(dtype: str, shape, data: bytes) -> list:
 def f8(*x) -> bytes:
     return np.array(x, "<f8").tobytes()
 
-GOOD = encode(messages()["best_last"], RUN)
+GOOD = encode(messages()["best_last"])
 PLAN = a_plan()
 
 
@@ -210,7 +222,7 @@ MALFORMED = {
     "random_garbage": (np.random.default_rng(3).bytes(300), "undecodable"),
     "a_pickle": (pickle.dumps(messages()["best_last"]), "undecodable"),
     "not_bytes": ("a str", "undecodable"),
-    "a_list": (pack([2, "best", RUN]), "not a map"),
+    "a_list": (pack([3, "best"]), "not a map"),
     "an_int": (pack(7), "not a map"),
     "extra_key": (mutated("best_last", extra=1), "extra keys"),
     "missing_key": (mutated("best_last", final=None), "missing keys"),
@@ -221,8 +233,7 @@ MALFORMED = {
     "version_1": (mutated("best_last", schema=1), "schema version"),
     "version_as_bool": (mutated("best_last", schema=True), "schema version"),
     "missing_version": (mutated("best_last", schema=None), "schema version"),
-    "wrong_run_id": (mutated("best_last", run="run-other"), "run id"),
-    "run_id_bytes": (mutated("best_last", run=RUN.encode()), "run id"),
+    "a_run_id_schema_2_had": (mutated("best_last", run="run-7f3a"), "extra keys"),
     "long_run_id": (mutated("best_last", run="r" * 10_000), "undecodable"),
     "robot_7_of_3": (mutated("best_last", robot=7), "robot 7"),
     "robot_negative": (mutated("control", robot=-1), "robot -1"),
@@ -294,7 +305,7 @@ MALFORMED = {
                               "neighbours"),
     "telemetry_neighbour_self": (mutated("telemetry", neighbours=array("<i8", [2], np.array([0, 1]).tobytes())),
                                  "neighbours"),
-    "telemetry_counts_not_per_link": (mutated("telemetry", late=array("<i8", [1], bytes(8))), "shape"),
+    "telemetry_counts_not_per_link": (mutated("telemetry", overflow=array("<i8", [1], bytes(8))), "shape"),
     "telemetry_negative_count": (mutated("telemetry", dropped=array("<i8", [2], np.array([0, -1]).tobytes())),
                                  "below 0"),
     "telemetry_age_below_minus_1": (mutated("telemetry", age=array("<i8", [2], np.array([-2, 0]).tobytes())),
@@ -402,7 +413,7 @@ def test_reject_log_warns_at_most_once_per_interval(caplog):
 
 
 ODD_VALUES = [None, True, False, 0, -1, 1, 3, 2**63, -(2**63), 2**64 - 1, 0.0, -0.0, 1.5, math.nan, math.inf,
-              -math.inf, 1e308, "", "plant", "best", RUN, "<f8", "<i8", "|O", b"", b"\x00" * 8, [], [3], ["<f8", [3]],
+              -math.inf, 1e308, "", "plant", "best", "run-7f3a", "<f8", "<i8", "|O", b"", b"\x00" * 8, [], [3], ["<f8", [3]],
               ["<f8", [3], bytes(24)], ["<f8", [1, 2], bytes(16)], ["<i8", [2], bytes(16)], {}, {"schema": 2},
               msgpack.ExtType(1, b"")]
 
@@ -455,7 +466,7 @@ def mutate_structure(rng: np.random.Generator, d: dict) -> bytes:
 
 def test_fuzzed_messages_decode_or_raise_decode_error(decoder):
     rng = np.random.default_rng(2024)
-    valid = [encode(m, RUN) for m in messages().values()]
+    valid = [encode(m) for m in messages().values()]
     raws = [msgpack.unpackb(v) for v in valid]
     outcomes = {"decoded": 0, "rejected": 0}
     for n in range(4000):
@@ -468,5 +479,5 @@ def test_fuzzed_messages_decode_or_raise_decode_error(decoder):
             continue
         outcomes["decoded"] += 1
         assert type(msg) in KINDS.values()
-        assert_identical(decoder.decode(encode(msg, RUN)), msg)  # what decodes is valid through and through
+        assert_identical(decoder.decode(encode(msg)), msg)  # what decodes is valid through and through
     assert outcomes["decoded"] > 100 and outcomes["rejected"] > 1000

@@ -50,7 +50,8 @@ def test_sync_run_matches_inprocess(tmp_path, args):
     m = summary["messages"]
     robots, ticks, gens = summary["robots"], summary["ticks"], 20
     assert m["sent"] == robots * ticks * (gens + 1)
-    assert m["missed"] == 0 and m["rejected"] == 0 and m["late"] == 0
+    assert m["missed"] == 0 and m["rejected"] == 0 and m["overflow"] == 0
+    assert m == json.loads((tmp_path / "i" / "summary.json").read_text())["messages"]  # bytes included
     assert set(summary["step_time_ms"]) >= {"median", "p95", "compute", "wait"}
     pids = json.loads((tmp_path / "d" / "processes.json").read_text())["pids"]
     assert len(pids) == robots + 2  # launcher, plant, agents
@@ -207,7 +208,7 @@ def test_malformed_messages_are_rejected_counted_and_change_nothing(tmp_path):
         info = json.loads((out / "processes.json").read_text())
         prefix = f"cpso/{info['run_id']}/"
         # a well-formed best of robot 0, on robot 2's key: a robot speaking for another
-        impostor = codec.encode(Best(0, 10**6, 1, np.zeros(3), np.zeros(18), 0.0, False, 10**9), info["run_id"])
+        impostor = codec.encode(Best(0, 10**6, 1, np.zeros(3), np.zeros(18), 0.0, False, 10**9))
         with zenoh.open(zenoh_config(None, [info["endpoints"]["plant"]])) as s:  # loopback only
             pubs = {key: s.declare_publisher(prefix + key) for key in ("best/0", "best/2", "state/1", "control/2")}
             assert wait_for(lambda: len(list(s.info.peers_zid())) >= 4, 30), "this peer never met the run's peers"

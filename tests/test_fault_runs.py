@@ -33,13 +33,17 @@ def summary_of(tmp_path, name):
     return json.loads((tmp_path / name / "summary.json").read_text())
 
 
-def test_sync_delay_changes_nothing_but_the_time(tmp_path):
-    args = ["--duration", "1", *SMALL, *EXACT]
-    base_csv, base = distributed(tmp_path, "base", *args)
-    slow_csv, slow = distributed(tmp_path, "slow", *args, "--delay", "3")
-    assert slow_csv == base_csv
-    # every generation of every tick waits out a 3 ms link: at least 20 x 3 ms more per step
-    assert slow["step_time_ms"]["median"] > base["step_time_ms"]["median"] + 0.8 * 20 * 3
+@pytest.mark.parametrize("faults", [["--delay", "10", "--jitter", "5", "--drop", "0.2"], ["--bandwidth", "250"]],
+                         ids=["delay-jitter-drop", "bandwidth"])
+def test_sync_delays_and_bandwidth_are_simulated_alike_in_both_runtimes(tmp_path, faults):
+    """A delay or a slow link changes what the robots know (the run differs from the one
+    without), the same in both runtimes: every value and every count, bytes included."""
+    args = ["--duration", "2", *SMALL, *EXACT]
+    csv, s = distributed(tmp_path, "d", *args, *faults)
+    assert csv == inprocess(tmp_path, "i", *args, *faults)
+    assert csv != inprocess(tmp_path, "perfect", *args)
+    assert s["messages"] == summary_of(tmp_path, "i")["messages"]
+    assert s["messages"]["missed"] > 0  # rounds that went on without a newer particle
 
 
 def test_sync_with_30_percent_drops_matches_inprocess(tmp_path):
@@ -65,7 +69,7 @@ def test_async_with_delay_and_jitter_keeps_the_formation(tmp_path):
     inprocess(tmp_path, "cut", *args, "--drop", "1")
     assert s["ticks"] == 50 and s["mode"] == "async"
     assert s["formation_error"]["mean_last_half"] < 5 * mean_last_half_e_f(tmp_path / "cut")
-    assert s["messages"]["late"] > 0  # a delayed particle arrives after its generation
+    assert s["messages"]["missed"] > 0  # rounds without a newer particle: it was still on its way
 
 
 def expected_drops(sc, ticks, generations):

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from broker_free_sim import faults
-from broker_free_sim.faults import (BLOCK, FailureSchedule, FaultConfig, FaultModel, LinkParams, lag_generations,
+from broker_free_sim.faults import (BLOCK, FailureSchedule, FaultConfig, FaultModel, LinkParams,
                                     parse_faults, parse_partition)
 from broker_free_sim.scenario import ScenarioError
 
@@ -21,6 +21,8 @@ partitions = ["0,1|2@10-20"]
 from = 0
 to = 1
 drop = 0.5
+bandwidth = 250
+queue = 10
 """
 
 
@@ -41,11 +43,12 @@ def test_the_documented_example_parses():
     net = tomllib.loads(EXAMPLE)["network"]
     cfg = parse_faults(net["faults"], net["links"], 3)
     assert cfg.default == LinkParams(0.002, 0.001, "uniform", 0.1, (0.05, 0.5))
-    assert cfg.link(0, 1) == LinkParams(0.002, 0.001, "uniform", 0.5, (0.05, 0.5))
+    assert cfg.link(0, 1) == LinkParams(0.002, 0.001, "uniform", 0.5, (0.05, 0.5), 250.0, 10)
     assert cfg.link(1, 0) == cfg.default
     assert [str(p) for p in cfg.partitions] == ["0,1|2@10-20"]
     assert not cfg.is_null and parse_faults(None, None, 3).is_null
-    assert parse_faults({"burst": [0.0, 0.5], "delay": 0}, [{"from": 0, "to": 2}], 3).is_null
+    assert parse_faults({"burst": [0.0, 0.5], "delay": 0, "queue": 3}, [{"from": 0, "to": 2}], 3).is_null
+    assert not parse_faults({"bandwidth": 1000}, None, 3).is_null  # a capacity limit is a fault of its own
 
 
 def test_same_seed_same_verdicts_different_seed_different():
@@ -221,6 +224,14 @@ def test_counts_totals_equal_what_decide_returned():
     (None, [{"from": 0, "to": 1, "drop": -0.1}], "network.links[0].drop"),
     (None, [{"from": 0, "to": 1, "burst": [2, 0]}], "network.links[0].burst"),
     (None, [{"from": 0, "to": 1, "partitions": []}], "network.links[0].partitions"),
+    ({"bandwidth": 0}, None, "network.faults.bandwidth"),
+    ({"bandwidth": -250}, None, "network.faults.bandwidth"),
+    ({"bandwidth": "250k"}, None, "network.faults.bandwidth"),
+    ({"bandwidth": float("nan")}, None, "network.faults.bandwidth"),
+    ({"queue": -1}, None, "network.faults.queue"),
+    ({"queue": 2.5}, None, "network.faults.queue"),
+    ({"queue": True}, None, "network.faults.queue"),
+    (None, [{"from": 0, "to": 1, "bandwidth": 0.0}], "network.links[0].bandwidth"),
 ])
 def test_every_bad_field_raises_scenario_error_naming_it(table, links, field):
     with pytest.raises(ScenarioError) as e:
@@ -246,12 +257,6 @@ def test_bad_partition_strings_raise_naming_the_flag(text):
     with pytest.raises(ScenarioError) as e:
         parse_partition(text, 4, "--partition")
     assert e.value.field == "--partition" and "0,1|2@10-20" in str(e.value)
-
-
-def test_lag_generations():
-    assert [lag_generations(d, 0.01) for d in (0.0, 1e-6, 0.01, 0.0100001, 0.07, 0.03)] == [0, 1, 1, 2, 7, 3]
-    with pytest.raises(ValueError):
-        lag_generations(0.01, 0.0)
 
 
 def test_config_to_dict_round_trips():

@@ -85,6 +85,16 @@ def test_cooperation_beats_no_communication_on_the_converging_scenario(tmp_path)
     assert perfect < lossy < cut / 2  # lost particles cost accuracy; what gets through still helps
 
 
+def test_a_link_delay_costs_formation_accuracy(tmp_path):
+    """paper_tuned, 10 s, seeds 0 and 1: a 10 ms delay (20 generations of 0.5 ms) leaves each
+    robot steering by its neighbours' plans of 20 generations before. Measured: e_F 2.5-2.6e-5
+    without, 3.5-3.8e-4 m with (20 s, seeds 0-2: 2.9-3.2e-5 against 4.2-4.5e-4)."""
+    full = {"duration": 10.0, "swarm.particles": 100, "swarm.generations": 100}
+    e_f = {(d, s): run(tmp_path, f"d{d}-s{s}", "paper_tuned", **full, seed=s, **{"network.faults.delay": d})[0]
+           ["formation_error"]["mean_last_half"] for d in (0.0, 0.010) for s in (0, 1)}
+    assert min(e_f[0.010, s] for s in (0, 1)) > 3 * max(e_f[0.0, s] for s in (0, 1))
+
+
 def test_ctrl_c_stops_an_inprocess_run_and_keeps_its_completed_ticks(tmp_path):
     out = tmp_path / "run"
     p = launch_process("--inprocess", "--duration", "600", "--quiet", "--out", out)

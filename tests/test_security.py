@@ -26,9 +26,9 @@ SECRET_MARKERS = (b"PRIVATE KEY", b"LS0tLS1CRUdJTi")  # a PEM key, and base64 of
 def forged(run_id: str, robot: int, tick: int, seq: int) -> dict[str, bytes]:
     """Well-formed messages speaking for `robot`: full speed and a hard turn, a far pose."""
     plan = np.concatenate([np.full(9, 10.0), np.full(9, 3.14)])
-    return {f"control/{robot}": codec.encode(Control(robot, tick, 10.0, 3.14, plan, 0.0, np.zeros((2, 10, 2))), run_id),
-            f"best/{robot}": codec.encode(Best(robot, tick, 1, np.array([5.0, 5.0, 0.0]), plan, 0.0, False, seq), run_id),
-            f"state/{robot}": codec.encode(State(robot, tick, tick * 0.1, np.array([5.0, 5.0, 0.0])), run_id)}
+    return {f"control/{robot}": codec.encode(Control(robot, tick, 10.0, 3.14, plan, 0.0, np.zeros((2, 10, 2)))),
+            f"best/{robot}": codec.encode(Best(robot, tick, 1, np.array([5.0, 5.0, 0.0]), plan, 0.0, False, seq)),
+            f"state/{robot}": codec.encode(State(robot, tick, tick * 0.1, np.array([5.0, 5.0, 0.0])))}
 
 
 def attack(session, run_id: str, robot: int, until, puts: int = 400) -> None:

@@ -100,8 +100,9 @@ def test_recording_holds_both_views_series_and_a_row_per_tick(recorded):
                 + [f"metrics/slot_error/{j}" for j in range(m)]
                 + [f"{view}/{kind}/{j}" for j in range(m) for view in ("world", "frame") for kind in ("robots", "plans")]
                 + [f"robots/{j}/{name}" for j in range(m)
-                   for name in ("log10_cost", "log10_spread", "compute_ms", "wait_ms", "rejected")]
-                + [f"links/{i}-{j}/{c}" for j in range(m) for i in sc.neighbours[j] for c in ("dropped", "late", "missed")])
+                   for name in ("log10_cost", "log10_spread", "compute_ms", "wait_ms", "rejected", "generations")]
+                + [f"links/{i}-{j}/{c}" for j in range(m) for i in sc.neighbours[j]
+                   for c in ("dropped", "overflow", "missed", "kbit_s")])
     for entity in per_tick:
         assert index_values(series["/" + entity], "tick") == list(range(ticks)), entity
     assert index_values(series["/metrics/e_F"], "sim_time") == [round(k * sc.dt * 1e9) for k in range(ticks)]
@@ -375,7 +376,7 @@ def test_a_lossy_run_shows_the_counters_that_moved(tmp_path):
     run_inprocess(sc, tmp_path, quiet=True, record=tmp_path / "run.rrd", plots=False)
     views = final_views(tmp_path / "run.rrd")
     assert "dropped (cumulative, per link)" in views and "missed (cumulative, per link)" in views
-    assert "late (cumulative, per link)" not in views  # sync mode: nothing came late
+    assert "overflow (cumulative, per link)" not in views  # no queue: nothing overflowed
     dropped = temporal(tmp_path / "run.rrd")["/links/1-0/dropped"]
     summary = __import__("json").loads((tmp_path / "summary.json").read_text())
     last = max(index_values(dropped, "tick"))

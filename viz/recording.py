@@ -42,7 +42,8 @@ from broker_free_sim.scenario import Scenario
 APPLICATION_ID = "formation-mpc"
 POSE_HISTORY = 64  # ticks of poses kept for controls that arrive after a later state
 FRAME_TRAIL = 20  # ticks of trail in the formation's frame: short, it shows the relative motion
-COUNTERS = tuple(c for c in LINK_COUNTS if c != "received")  # anomalies, summed per link over the run
+COUNTERS = ("dropped", "overflow", "missed")  # anomalies, summed per link over the run
+assert set(COUNTERS) <= set(LINK_COUNTS)
 # Rerun's 2D view draws y downwards (rerun #1387): a static mirror on each subtree of the two
 # views shows the plane the usual way up. Data stay in metres; bounds are in the mirrored frame.
 WORLD_TREES = ("reference", "robots", "formation", "plans", "swarm")
@@ -133,12 +134,14 @@ def blueprint(scenario: Scenario, error_range, counters: list[str]) -> rrb.Bluep
     if scenario.gap_every:
         team.append(series("log10 gaps [%]", "metrics/gaps/**"))
     swarms = [series("log10 cost", [f"robots/{j}/log10_cost" for j in range(m)]),
+              series("generations per tick", [f"robots/{j}/generations" for j in range(m)]),
               series("log10 spread", [f"robots/{j}/log10_spread" for j in range(m)]),
               series("log10 best cost per generation", [f"swarm/{j}/log10_best_cost" for j in range(m)]),
               series("log10 spread per generation", [f"swarm/{j}/log10_spread" for j in range(m)])]
     timing = series("time per control step [ms]", [f"robots/{j}/{name}" for j in range(m)
                                                    for name in ("compute_ms", "wait_ms")])
-    right = [rrb.Tabs(*team, name="team"), rrb.Tabs(*swarms, name="robots"), timing]
+    load = series("link load [kbit/s]", [f"links/{i}-{j}/kbit_s" for i, j in links(scenario)])
+    right = [rrb.Tabs(*team, name="team"), rrb.Tabs(*swarms, name="robots"), rrb.Tabs(timing, load, name="timing")]
     if counters:  # one tab per counter that moved; more than 8 series: names on hover, no legend
         right.append(rrb.Tabs(*(series(f"{c} (cumulative, per link)", [p for p in counters if p.endswith(f"/{c}")])
                                 for c in COUNTERS + ("rejected",) if any(p.endswith(f"/{c}") for p in counters)),
@@ -317,6 +320,8 @@ class Recorder:
         if len(t.spread):
             rows[f"robots/{j}/log10_spread"].append((k, _log10(float(t.spread[-1]))))
         rows[f"robots/{j}/compute_ms"].append((k, 1e3 * t.compute_s))
+        if t.iterations:
+            rows[f"robots/{j}/generations"].append((k, t.iterations))
         rows[f"robots/{j}/wait_ms"].append((k, 1e3 * t.wait_s))
         for n, sender in enumerate(t.neighbours.tolist()):
             totals = self.totals.get((sender, j))
@@ -325,6 +330,7 @@ class Recorder:
             for c in COUNTERS:
                 totals[c] += int(getattr(t, c)[n])
                 rows[f"links/{sender}-{j}/{c}"].append((k, totals[c]))
+            rows[f"links/{sender}-{j}/kbit_s"].append((k, 8e-3 * int(t.bytes[n]) / self.dt))
         self.rejected[j] += t.rejected
         rows[f"robots/{j}/rejected"].append((k, int(self.rejected[j])))
         if len(t.best_cost):
@@ -409,13 +415,14 @@ class Recorder:
                       f"swarm/{j}/log10_best_cost": (c, f"robot {j}", 1.0),
                       f"swarm/{j}/log10_spread": (c, f"robot {j}", 1.0),
                       f"robots/{j}/compute_ms": (c, f"robot {j} compute", 2.0),
+                      f"robots/{j}/generations": (c, f"robot {j}", 1.5),
                       f"robots/{j}/wait_ms": ([lighter(colors[j])], f"robot {j} wait", 1.0),
                       f"robots/{j}/rejected": (c, f"robot {j} rejected", 1.5)}
             for path, (color, name, width) in styles.items():
                 rec.log(path, rr.SeriesLines(colors=color, names=name, widths=width), static=True)
         for i, j in self.links:  # a link in its receiver's colour, lighter for each further sender
             shade = lighter(colors[j], 0.45 * sc.neighbours[j].index(i) / max(1, len(sc.neighbours[j]) - 1))
-            for c in COUNTERS:
+            for c in COUNTERS + ("kbit_s",):
                 rec.log(f"links/{i}-{j}/{c}", rr.SeriesLines(colors=[shade], names=f"{i}→{j} {c}", widths=1.5),
                         static=True)
         for path, color, name in (("metrics/e_T", [31, 119, 180], "e_T"), ("metrics/e_F", [214, 39, 40], "e_F"),

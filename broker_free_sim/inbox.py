@@ -1,0 +1,185 @@
+"""Robot j's inbox of neighbour best particles, between the transport and the agent.
+
+Both runtimes put every `Best` that comes off the transport through `Inbox.offer`, with its
+size on the wire and the time it was sent; there the link's model (`timing.Link` and the
+seeded `faults.FaultModel`) decides whether it is lost and when it arrives. At each of its
+exchange rounds the agent is handed `Inbox.take(stamp, now)`: every best that has arrived
+by `now`.
+
+Clocks. In `sync` mode a best's send time is its sender's round time and `now` the
+receiver's, both in simulated ns (`timing.Timing`), so both runtimes hand the agent the
+same particles; the distributed runtime learns from `due` which neighbour's next best it
+must still wait for. In the wall-clock modes (async, realtime) a best is sent when it
+comes off the transport and `now` is the monotonic clock, in ns.
+
+Counts per link, since the last `take_counts` (Telemetry's): received (delivered by the
+link model, arriving now or later), dropped (lost: drop, burst, partition), overflow
+(dropped at a full queue), missed (rounds that went on without a newer particle from that
+neighbour than the previous round had), bytes (every best offered on the link) and
+bytes_received (those delivered).
+"""
+
+from __future__ import annotations
+
+import heapq
+
+import numpy as np
+
+from broker_free_sim.messages import LINK_COUNTS, Best, Telemetry
+from broker_free_sim.timing import Link
+
+NONE = (-1, -1)  # the stamp of no message
+
+
+class Inbox:
+    def __init__(self, robot: int, neighbours, timing, faults=None):
+        """timing: the run's `timing.Timing`; faults: a FaultModel, or None for perfect links."""
+        self.robot = robot
+        self.neighbours = tuple(neighbours)
+        self.index = {i: k for k, i in enumerate(self.neighbours)}
+        self.timing, self.faults = timing, faults
+        n = len(self.neighbours)
+        self.links = [Link(faults.config.link(i, robot)) for i in self.neighbours] if faults else None
+        self.arriving: list[tuple[int, int, int, Best]] = []  # heap of (arrival, order, k, message)
+        self._order = 0
+        self.ready: list[list[Best]] = [[] for _ in range(n)]  # arrived, not taken yet
+        self.seen: list[tuple[int, int] | None] = [(0, -1)] * n  # newest stamp off the transport; None: unknown
+        self.settled = [NONE] * n  # newest stamp arrived or lost (the wall-clock waits)
+        self.finished = [-1] * n  # last tick whose final best came off the transport
+        self.used = [NONE] * n  # newest stamp handed to the agent
+        self.absent = [-1] * n  # the tick in which a wait for the neighbour timed out: not waited for again
+        self.reset_counts()
+
+    # -- in from the transport --------------------------------------------------------
+    def offer(self, msg: Best, size: int, sent_at: int) -> None:
+        """A best comes off the transport: decide its fate and when it arrives."""
+        k = self.index.get(msg.robot)
+        if k is None:
+            return
+        stamp = (msg.tick, msg.generation)
+        self.seen[k] = stamp
+        if msg.final and msg.tick > self.finished[k]:
+            self.finished[k] = msg.tick
+        self.bytes[k] += size
+        arrival = sent_at
+        if self.faults is not None:
+            # the verdict first: the fault model's draws step through every message of the link
+            verdict = self.faults.decide(msg.robot, self.robot, msg.seq, msg.tick * self.timing.dt)
+            end = self.links[k].transmit(sent_at, size)
+            if end is None:
+                self.overflow[k] += 1
+                self._settle(k, stamp)
+                return
+            if not verdict.delivered:
+                self.dropped[k] += 1
+                self._settle(k, stamp)  # nobody waits for a message its own link model lost
+                return
+            arrival = end + round(verdict.delay_s * 1e9)
+        self.received[k] += 1
+        self.bytes_received[k] += size
+        self._order += 1
+        heapq.heappush(self.arriving, (arrival, self._order, k, msg))
+
+    def arrive(self, now: int) -> int | None:
+        """Move what has arrived by `now` to the agent's side; the next arrival after, if any."""
+        arriving = self.arriving
+        while arriving and arriving[0][0] <= now:
+            _, _, k, msg = heapq.heappop(arriving)
+            self.ready[k].append(msg)
+            self._settle(k, (msg.tick, msg.generation))
+        return arriving[0][0] if arriving else None
+
+    def _settle(self, k: int, stamp) -> None:
+        if stamp > self.settled[k]:
+            self.settled[k] = stamp
+
+    # -- out to the agent -------------------------------------------------------------
+    def take(self, stamp, now: int) -> list[Best]:
+        """The bests arrived by `now`, for the agent at its round `stamp`; counts a miss for
+        each neighbour with nothing newer than it had."""
+        self.arrive(now)
+        out = []
+        for k, ready in enumerate(self.ready):
+            newest = self.used[k]
+            for m in ready:
+                if (m.tick, m.generation) > newest:
+                    newest = (m.tick, m.generation)
+            if newest == self.used[k]:
+                self.missed[k] += 1
+            else:
+                self.used[k] = newest
+            if ready:
+                out.extend(ready)
+                self.ready[k] = []
+        return out
+
+    # -- whom to wait for -------------------------------------------------------------
+    def due(self, tick: int, now: int, alive=None) -> list[int]:
+        """Sync: the neighbours whose next best may have arrived by simulated time `now` but
+        has not come off the transport yet (conservative: its round time plus its link's
+        least delay, which also bounds every later one). Not waited for: a dead neighbour,
+        one whose wait already timed out in this tick. A neighbour lost since its last best
+        (a new agent, whose first best is of the current tick or later) is waited for as if
+        its next best were this tick's warm start."""
+        out = []
+        timing = self.timing
+        for k, i in enumerate(self.neighbours):
+            if self.absent[k] == tick or (alive is not None and not alive(i)):
+                continue
+            seen = self.seen[k]
+            nxt = (tick, 0) if seen is None else timing.next_stamp(i, *seen)
+            sent = timing.round_time(i, *nxt)
+            earliest = sent if self.links is None else self.links[k].earliest_arrival(sent)
+            if earliest <= now:
+                out.append(i)
+        return out
+
+    def waiting_for(self, stamp, alive=None) -> list[int]:
+        """Realtime: the neighbours whose particle of `stamp` has neither arrived nor been lost.
+
+        Not waited for: a dead neighbour; past generation 0, one that has not shown up in
+        this tick (it missed the tick, e.g. it is rejoining); one whose tick is over (an
+        anytime agent that stopped early); one whose wait timed out in this tick.
+        """
+        tick, gen = stamp
+        return [i for k, i in enumerate(self.neighbours)
+                if self.settled[k] < stamp and self.finished[k] < tick and self.absent[k] != tick
+                and (gen == 0 or (self.seen[k] or NONE)[0] == tick) and (alive is None or alive(i))]
+
+    def finals_pending(self, tick: int, running) -> list[int]:
+        """The neighbours running ticks (running(i): a live agent past its start-up) whose
+        final best of `tick` has not come off the transport; one whose wait already timed
+        out in this tick is left out. With a link delay a neighbour may not have sent
+        anything of the tick before this robot finished it."""
+        return [i for k, i in enumerate(self.neighbours)
+                if self.finished[k] < tick and self.absent[k] != tick and running(i)]
+
+    def timed_out(self, neighbour: int, tick: int) -> None:
+        """A wait for this neighbour ran out: do not wait for it again in this tick."""
+        self.absent[self.index[neighbour]] = tick
+
+    def lost(self, neighbour: int) -> None:
+        """The neighbour's agent is gone: a new one would start its own sequence."""
+        k = self.index.get(neighbour)
+        if k is not None:
+            self.seen[k] = None
+
+    # -- counts -----------------------------------------------------------------------
+    def take_counts(self) -> dict:
+        """The per-link counters since the last call (Telemetry's fields), indexed like
+        `neighbours`, and zero them."""
+        counts = {"neighbours": np.asarray(self.neighbours, np.int64),
+                  **{name: np.asarray(getattr(self, name), np.int64) for name in LINK_COUNTS}}
+        self.reset_counts()
+        return counts
+
+    def reset_counts(self) -> None:
+        """Zero the per-link counters (plain lists: they are incremented on the hot path)."""
+        for name in LINK_COUNTS:
+            setattr(self, name, [0] * len(self.neighbours))
+
+
+def telemetry(report: dict, inbox: Inbox, rejected: int = 0, **times) -> Telemetry:
+    """A tick's Telemetry: what the agent reports of its step (Agent.report), its inbox's
+    per-link counts, which this takes, and the transport's part of the time split."""
+    return Telemetry(**report, rejected=rejected, **times, **inbox.take_counts())
