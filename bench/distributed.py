@@ -10,7 +10,7 @@ Targets (2-core machine, paper scenario, sync): distributed step <= 3.5x the in-
 step, real-time factor >= 3, step <= 1.25x generations x the lockstep round; ring of 24
 robots <= 180 ms per step.
 
-  python bench/distributed.py [--duration 10] [--rings 6 12 24] [--no-recording-run]
+  python bench/distributed.py [--duration 10] [--rings 6 12 24] [--delays 0 1 5 20] [--no-recording-run]
 """
 
 from __future__ import annotations
@@ -44,11 +44,13 @@ def main(argv=None) -> int:
     p.add_argument("--duration", type=float, default=10.0, help="simulated seconds per run (default 10)")
     p.add_argument("--rings", type=int, nargs="*", default=[6, 12, 24], help="ring sizes to run")
     p.add_argument("--no-recording-run", action="store_true", help="skip the paper run with recording")
+    p.add_argument("--delays", type=float, nargs="*", default=[0.0, 1.0, 5.0, 20.0], metavar="MS",
+                   help="link delays (ms) at which to time the paper step (default 0 1 5 20; none: skip)")
     p.add_argument("--security-pairs", type=int, default=2, metavar="N",
                    help="paper runs authenticated and --insecure, alternately, N pairs (default 2; 0: none)")
     a = p.parse_args(argv)
-    if a.duration <= 0 or any(n < 3 for n in a.rings):
-        p.error("--duration > 0 and ring sizes >= 3")
+    if a.duration <= 0 or any(n < 3 for n in a.rings) or any(d < 0 for d in a.delays):
+        p.error("--duration > 0, ring sizes >= 3, delays >= 0")
 
     one_way = lockstep.measure(2, 1000, pingpong=True)
     print(f"Zenoh one-way latency (median, half round trip): {one_way * 1e6:.0f} us")
@@ -69,6 +71,13 @@ def main(argv=None) -> int:
               f"{d['real_time_factor']:>7.2f}{st['median'] / (sc.swarm.generations * round_s * 1e3):>14.2f}"
               f"{ip['median_ms']:>11.1f}{st['median'] / ip['median_ms']:>12.1f}   {'':16}{split['publish']:>7.0f}"
               f"{split['wait'] - split['decode']:>9.0f}{split['decode']:>8.0f}{split['compute']:>9.0f}", flush=True)
+    if a.delays:  # simulated delays: the wall time of a step at each
+        steps = []
+        for d in a.delays:
+            sc = scenario.load(None, {"duration": a.duration, "network.faults.delay": d * 1e-3})
+            r = distributed(sc, record=False)
+            steps.append(f"{d:g} ms: {r['step_time_ms']['median']:.1f} ms (wait {r['step_time_ms']['wait']['median']:.1f})")
+        print("paper_triangle step (median; an agent's wait per step) at a link delay of " + ", ".join(steps), flush=True)
     if a.security_pairs > 0:  # authentication's cost: pairs on the same machine, alternately
         sc, medians = cases[0][1], {True: [], False: []}
         for _ in range(a.security_pairs):

@@ -25,7 +25,8 @@ runs/sweep-<timestamp>/) gets:
              bars the 95 % intervals
 
 Figures: e_T, e_F, closed_loop_cost, prediction_error (each the mean over the second half
-of a run, in m, m, cost units, m), step_ms (median control-step time), rounds (best
+of a run, in m, m, cost units, m), missed (the share of exchange rounds that went on
+without a newer particle from a neighbour, over every link), step_ms (median control-step time), rounds (best
 messages a robot sends per control step: G/K + 1 with K = exchange-every), kbit_s (the
 mean load offered to a link, over the links), generations (run per agent and tick: fewer
 than G where the compute budget stopped the swarm).
@@ -61,11 +62,12 @@ from runtime import cli  # noqa: E402
 
 PROG = "sweep.py"
 RUNTIMES = ("inprocess", "distributed")
-FIGURES = ("e_T", "e_F", "closed_loop_cost", "prediction_error", "step_ms", "rounds", "kbit_s", "generations")
-UNITS = {"e_T": "m", "e_F": "m", "closed_loop_cost": "", "prediction_error": "m", "step_ms": "ms", "rounds": "",
-         "kbit_s": "kbit/s", "generations": ""}
+FIGURES = ("e_T", "e_F", "closed_loop_cost", "prediction_error", "missed", "step_ms", "rounds", "kbit_s",
+           "generations")
+UNITS = {"e_T": "m", "e_F": "m", "closed_loop_cost": "", "prediction_error": "m", "missed": "", "step_ms": "ms",
+         "rounds": "", "kbit_s": "kbit/s", "generations": ""}
 AXES = {f.name: f for f in cli.FLAGS if f.type in (int, float) and f.field != "seed"}
-FIGSIZE, DPI = (20.0, 8.0), 100  # -> 2000 x 800 pixels
+FIGSIZE, DPI = (16.0, 12.0), 100  # -> 1600 x 1200 pixels
 
 
 class SweepError(ValueError):
@@ -194,7 +196,18 @@ def figures(summary: dict) -> dict:
             "step_ms": summary["step_time_ms"]["median"],
             "rounds": summary["messages"]["sent"] / (ticks * robots) if ticks else None,
             "kbit_s": _mean([link["kbit_s"] for link in summary["messages"]["links"].values()]),
+            "missed": missed_share(summary),
             "generations": (summary.get("generations") or {}).get("mean")}
+
+
+def missed_share(summary: dict) -> float | None:
+    """The share of exchange rounds, over every link, that went on without a newer particle
+    from the neighbour: its missed count over the rounds its receiver took (every best a
+    robot sends but its final ones)."""
+    m, ticks = summary["messages"], summary["ticks"]
+    sent = {name.split("->")[0]: link["sent"] for name, link in m["links"].items()}
+    takes = sum(sent.get(name.split("->")[1], 0) - ticks for name in m["links"])
+    return m["missed"] / takes if takes > 0 else None
 
 
 def _mean(values) -> float | None:
@@ -279,7 +292,7 @@ def write_plot(path: Path, axes, cells, about: str) -> None:
     from matplotlib.figure import Figure  # the Agg canvas, no pyplot state
 
     fig = Figure(figsize=FIGSIZE, dpi=DPI)
-    panels = fig.subplots(2, 4).ravel()
+    panels = fig.subplots(3, 3).ravel()
     first, rest = axes[0], axes[1:]
     groups = dict.fromkeys(c["cell"][1:] for c in cells)
     x_of = (lambda v: v[0]) if first.flag.nargs else (lambda v: v)
@@ -295,7 +308,7 @@ def write_plot(path: Path, axes, cells, about: str) -> None:
         if min(xs) > 0 and max(xs) / min(xs) >= 10:
             ax.set_xscale("log")
         finite = [c[name][0] for c in cells if c[name][0] > 0]
-        if name not in ("rounds", "generations") and finite and max(finite) / min(finite) >= 10:
+        if name not in ("rounds", "generations", "missed") and finite and max(finite) / min(finite) >= 10:
             ax.set_yscale("log")
         ax.grid(True, alpha=0.3)
     if rest:

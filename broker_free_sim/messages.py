@@ -168,7 +168,8 @@ class Telemetry:
 
     The time split of the step (s): compute (the swarm), wait (for neighbours' particles,
     decoding them included), publish (encoding and handing this agent's messages to the
-    transport), decode (of what came in while waiting). In-process only compute counts.
+    transport), decode (of what came in), and agent_step, the whole of it from the state's
+    arrival to the control's publication. In-process only compute counts.
     """
 
     robot: int = spec(ROBOT)
@@ -179,6 +180,7 @@ class Telemetry:
     wait_s: float = spec(Real(nonneg=True), default=0.0, time_split=True)
     publish_s: float = spec(Real(nonneg=True), default=0.0, time_split=True)
     decode_s: float = spec(Real(nonneg=True), default=0.0, time_split=True)
+    agent_step_s: float = spec(Real(nonneg=True), default=0.0, time_split=True)  # the whole step: state to control
     iterations: int = spec(COUNT, default=0)  # the solver's: generations run (PSO) or L-BFGS-B iterations
     grad_norm: float = spec(Real(nonneg=True, nan=True), default=math.nan)  # projected gradient at the solution
     sent: int = spec(COUNT, default=0)

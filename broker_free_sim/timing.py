@@ -48,6 +48,11 @@ class Timing:
         else:
             self.generations = (sw.generations,) * scenario.robots
 
+    @property
+    def lockstep(self) -> bool:
+        """Every robot runs at one pace: their rounds fall at the same times."""
+        return len(set(self.generation_ns)) == 1 and len(set(self.generations)) == 1
+
     def round_time(self, robot: int, tick: int, generation: int) -> int:
         """ns: when robot's round (tick, generation) happens."""
         return tick * self.tick_ns + generation * self.generation_ns[robot]

@@ -131,12 +131,14 @@ class AgentProcess:
             if self.mode == "realtime":  # anytime CPSO: stop the generations when the budget is spent
                 self.tick_deadline = time.monotonic() + self.budget
                 stop = lambda: time.monotonic() >= self.tick_deadline  # noqa: E731
+            t0 = time.monotonic()
             control = run_steps({self.robot: self.agent.control_step(tick, state.pose, stop)}, self.exchange)
             node.publish(control[self.robot])
+            step_s = time.monotonic() - t0
             self.await_finals(tick)
             rejected, self.rejected_before = node.rejects.count - self.rejected_before, node.rejects.count
             node.publish(telemetry(self.agent.report(tick), self.inbox, rejected, wait_s=self.wait_s,
-                                   **node.take_spent()))
+                                   agent_step_s=step_s, **node.take_spent()))
 
 
 def run_agent(scenario, robot: int, run_id: str, listen, connect, ready_timeout: float, credentials=None) -> int:

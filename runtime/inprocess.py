@@ -42,16 +42,14 @@ class InProcessRun:
         self.log = RunLog(scenario, stream_to)
         self.step_times: list[float] = []
         self.timing = Timing(scenario)
-        self.inbox = [Inbox(j, a.neighbours, self.timing, link_model(net.faults, scenario.seed))
-                      for j, a in enumerate(self.agents)]
+        self.inbox = [self.new_inbox(j) for j in range(len(self.agents))]
         if self.central is not None and (net.kill or net.restart or not net.faults.is_null):
             raise ValueError(f"controller {scenario.controller}: one controller for all robots has no links and "
                              "no agents to fail; faults, kills and restarts need the cpso controller")
         self.states: dict = {}
         self.controls: dict = {}
-        for j, agent in enumerate(self.agents):
-            for i in agent.neighbours:
-                self.bus.subscribe(f"best/{i}", self._offer_to(self.inbox[j]))
+        self.receivers = [[j for j in range(scenario.robots) if i in scenario.neighbours[j]]
+                          for i in range(scenario.robots)]  # of robot i's bests
         self.bus.subscribe("state/*", lambda s: self.states.__setitem__(s.robot, s))
         self.bus.subscribe("control/*", lambda c: self.controls.__setitem__(c.robot, c))
         self.telemetry = TelemetryLog(scenario.swarm.generations if self.central is None else None)
@@ -59,9 +57,9 @@ class InProcessRun:
         self.active = [True] * scenario.robots
         self.failures = FailureSchedule(net)
 
-    def _offer_to(self, inbox: Inbox):
-        round_time = self.timing.round_time
-        return lambda msg: inbox.offer(msg, wire_size(msg), round_time(msg.robot, msg.tick, msg.generation))
+    def new_inbox(self, j: int) -> Inbox:
+        return Inbox(j, self.scenario.neighbours[j], self.timing, link_model(self.scenario.network.faults,
+                                                                             self.scenario.seed))
 
     def round_time(self, best) -> int:
         """Simulated ns of the round in which `best` is published."""
@@ -75,12 +73,19 @@ class InProcessRun:
             return True
         if what == "restart" and not self.active[j]:
             self.active[j], self.agents[j] = True, Agent(self.scenario, j)
+            self.inbox[j] = self.new_inbox(j)  # a new process: it heard nothing while it was gone
             return True
         return False
 
     def exchange(self, bests: dict) -> dict:
-        """One round time: publish every best of it, then give each agent what has arrived by then."""
-        for best in bests.values():
+        """One round time: hand every best of it to its receivers' inboxes (sent now, with its
+        size on the wire) and publish it on the bus (the recorder), then give each agent
+        what has arrived by then."""
+        for j, best in bests.items():
+            size, sent = wire_size(best), self.round_time(best)
+            for r in self.receivers[j]:
+                if self.active[r]:  # a killed agent's process hears nothing
+                    self.inbox[r].offer(best, size, sent)
             self.bus.publish(best)
         return {j: None if best.final else self.inbox[j].take((best.tick, best.generation), self.round_time(best))
                 for j, best in bests.items()}
@@ -96,7 +101,8 @@ class InProcessRun:
             self.central_step(k)
         else:
             steps = {j: a.control_step(k, self.states[j].pose) for j, a in enumerate(self.agents) if self.active[j]}
-            for j, control in run_steps(steps, self.exchange, self.round_time).items():
+            order = None if self.timing.lockstep else self.round_time  # equal paces: every round at once
+            for j, control in run_steps(steps, self.exchange, order).items():
                 bus.publish(control)
                 bus.publish(telemetry(self.agents[j].report(k), self.inbox[j]))
         record = plant.advance(self.controls)
