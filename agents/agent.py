@@ -107,7 +107,7 @@ class Agent:
         self.receive((yield self._best(0, pose, warm, np.nan)))
         t0 = time.perf_counter()
 
-        seeds = [warm] + [self.nb_plans[k] for k, (t, _) in enumerate(self.nb_stamp) if t == tick]
+        seeds = [warm] + self.neighbour_seeds(tick)
         swarm = self.swarm = cpso.initial_swarm(seeds, self.lo, self.hi, sw.particles, self.rng)
         costs = np.empty(last := self.generations)
         spreads = np.empty(last)
@@ -137,6 +137,17 @@ class Agent:
         self.compute_s += time.perf_counter() - t0
         return Control(self.robot, tick, float(self.plan[0]), float(self.plan[h]), self.plan,
                        swarm.gbest_cost, self.predictions())
+
+    def neighbour_seeds(self, tick: int) -> list[np.ndarray]:
+        """The neighbours' bests that join the own warm start in the first swarm of the tick
+        (paper 2.1.1, swarm.neighbour_seeds): "newest", each neighbour's newest best advanced
+        to this tick as a warm start is (in lockstep, its warm start of this tick); "current",
+        only those of this tick; "none"."""
+        rule = self.scenario.swarm.neighbour_seeds
+        held = [(k, t) for k, (t, _) in enumerate(self.nb_stamp) if t >= 0 and self.nb_shifts[k] >= 0]
+        if rule == "newest":
+            return [shift_plan(self.nb_plans[k], int(self.nb_shifts[k])) for k, _ in held]
+        return [self.nb_plans[k] for k, t in held if t == tick] if rule == "current" else []
 
     def predictions(self) -> np.ndarray:
         """The neighbours' predicted positions (n, N, 2) the last generation was evaluated

@@ -22,6 +22,7 @@ from broker_free_sim.validation import ScenarioError, Table, finite as _finite
 SCENARIO_DIR = Path(__file__).resolve().parent.parent / "scenarios"
 DEFAULT_SCENARIO = SCENARIO_DIR / "paper_triangle.toml"
 MODES = ("sync", "async", "realtime")
+NEIGHBOUR_SEEDS = ("newest", "current", "none")
 CONTROLLERS = ("cpso", "central-pso", "central-opt")
 
 
@@ -35,6 +36,10 @@ class Swarm:
     c2: float = 2.0
     velocity_limit: float = 0.2  # fraction of each dimension's range
     exchange_every: int = 1  # K: bests exchanged at generation 0 and every K-th generation (1: the paper)
+    # Which neighbours' bests seed a swarm at its first generation (paper 2.1.1): "newest", each
+    # neighbour's newest best, advanced to this tick (in lockstep its warm start of this tick);
+    # "current", only those of this tick (none when a delay holds them back); "none".
+    neighbour_seeds: str = "newest"
 
 
 @dataclass(frozen=True)
@@ -302,6 +307,7 @@ def _swarm(t: Table) -> Swarm:
         c1=t.number("c1", d.c1, lo=0.0), c2=t.number("c2", d.c2, lo=0.0),
         velocity_limit=t.number("velocity_limit", d.velocity_limit, lo=0.0, hi=1.0, lo_open=True),
         exchange_every=t.number("exchange_every", d.exchange_every, lo=1, hi=100_000, integer=True),
+        neighbour_seeds=t.choice("neighbour_seeds", d.neighbour_seeds, NEIGHBOUR_SEEDS),
     )
     t.close()
     return swarm

@@ -13,7 +13,7 @@ from typing import Callable
 
 from broker_free_sim.faults import JITTER_DISTRIBUTIONS
 from broker_free_sim.formation import GRAPHS, PATTERNS
-from broker_free_sim.scenario import CONTROLLERS, MODES, ScenarioError
+from broker_free_sim.scenario import CONTROLLERS, MODES, NEIGHBOUR_SEEDS, ScenarioError
 
 
 @dataclass(frozen=True)
@@ -57,6 +57,9 @@ FLAGS = (
     Flag("exchange-every", "swarm.exchange_every", "exchange the bests at generation 0 and every K-th "
          "generation; in between each swarm evaluates against the bests it holds (default 1: the paper)",
          int, "K"),
+    Flag("neighbour-seeds", "swarm.neighbour_seeds", "which neighbours' bests seed the first swarm of a tick: "
+         "newest (default: each one's newest, advanced to the tick), current (only those of the tick itself), "
+         "none", str, choices=NEIGHBOUR_SEEDS),
     Flag("robots", "robots.count", "number of robots; they start on their formation slots (named pattern)",
          int, "N"),
     Flag("formation", "formation.pattern", "named formation pattern", str, choices=PATTERNS),

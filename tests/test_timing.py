@@ -152,3 +152,19 @@ def test_rounds_run_in_time_order_with_robots_of_different_speeds():
                      [(0, 4), (1, 2), (2, 4)], [(1, 3)], [(1, 4)]]
     assert math.isclose(t.round_time(1, 0, 4) / 1e9, 0.008)
     assert to_ns(0.0005) == 500_000
+
+
+@pytest.mark.parametrize("rule,expected", [("newest", 2), ("current", 1), ("none", 0)])
+def test_neighbour_seeds_are_the_newest_bests_advanced_to_the_tick(rule, expected):
+    """Robot 0 at tick 5 holds robot 1's best of tick 5 and robot 2's of tick 4 (a delay held
+    back its tick-5 warm start): newest seeds with both, robot 2's shifted by one input."""
+    sc = scenario.load(None, {"swarm.neighbour_seeds": rule})
+    agent = Agent(sc, 0)
+    agent.tick = 5
+    plan1, plan2 = np.arange(18.0), np.arange(18.0) + 100
+    agent.receive([Best(1, 5, 0, np.zeros(3), plan1, np.nan, False, 1), Best(2, 4, 100, np.zeros(3), plan2, 0.1, True, 1)])
+    seeds = agent.neighbour_seeds(5)
+    assert len(seeds) == expected
+    if rule == "newest":
+        np.testing.assert_array_equal(seeds[0], plan1)
+        np.testing.assert_array_equal(seeds[1], np.r_[plan2[1:9], plan2[8], plan2[10:], plan2[17]])
