@@ -7,7 +7,7 @@ neighbours' `Best` messages that arrived; when done it returns the `Control`.
 order; which messages each is sent, and how long to wait for them, is the runtime's
 `exchange`:
 
-    controls = run_steps({j: agent.control_step(tick, pose)}, exchange)
+    controls = run_steps({j: agent.control_step(state)}, exchange)
 """
 
 from __future__ import annotations
@@ -18,8 +18,9 @@ from typing import Callable, Generator, Iterable, Mapping
 import numpy as np
 
 from agents import cpso
-from broker_free_sim.messages import Best, Control
+from broker_free_sim.messages import Best, Control, State
 from broker_free_sim.model import rollout, shift_plan
+from broker_free_sim.safety import constant_velocity
 from broker_free_sim.scenario import Scenario
 from broker_free_sim.timing import Timing
 
@@ -35,12 +36,16 @@ class Agent:
         self.scenario, self.robot = sc, robot
         self.neighbours = sc.neighbours[robot]
         self.rng = robot_rng(sc.seed, robot)
-        self.lo, self.hi = cpso.bounds(mpc.horizon, mpc.v_max, mpc.omega_max)
-        self.box = cpso.make_box(self.lo, self.hi, sw.velocity_limit)
-        self.offset = np.array(sc.offsets[robot], float)  # a writable copy: numba compiles read-only arrays 5x slower here
+        self.bounds = cpso.Bounds.of(*cpso.bounds(mpc.horizon, mpc.v_max, mpc.omega_max), sw.velocity_limit)
+        # writable copies: numba compiles read-only arrays 5x slower here
+        self.offset = np.array(sc.offsets[robot], float)
+        self.P, self.Q = np.array(mpc.P, float), np.array(mpc.Q, float)
         self.plan = np.zeros(2 * (mpc.horizon - 1))  # standstill before the first step
         self.horizon_times = np.arange(mpc.horizon) * mpc.prediction_dt
-        self.coef = np.array([mpc.prediction_dt, 0.0, sw.c1, sw.c2, *mpc.P, *mpc.Q])
+        # keeping clear (broker_free_sim/safety.py): obstacles, weights, the robots sensed this tick
+        self.obstacles, self.keep = sc.safety.kernel_obstacles(), sc.safety.kernel_weights()
+        self.sensed = np.zeros((0, mpc.horizon, 2))  # their constant-velocity tracks
+        self.sensed_nb = np.zeros(0, np.int64)  # the neighbour index of each, -1 for none
         n = len(self.neighbours)
         self.nb_index = {i: k for k, i in enumerate(self.neighbours)}
         self.nb_offsets = np.asarray(sc.offsets, float)[list(self.neighbours)].reshape(n, 2)
@@ -92,15 +97,24 @@ class Agent:
         self.nb_shifts[k] = shift if shift < self.scenario.mpc.horizon else -1
 
     # -- one control step -----------------------------------------------------
-    def control_step(self, tick: int, pose, stop: Callable[[], bool] | None = None
+    def sense(self, state: State) -> None:
+        """The robots the plant says this one senses, as tracks at constant velocity."""
+        mpc = self.scenario.mpc
+        self.sensed = constant_velocity(state.sensed, mpc.horizon, mpc.prediction_dt)
+        self.sensed_nb = np.array([self.nb_index.get(int(i), -1) for i in state.sensed_ids], np.int64)
+
+    def control_step(self, state: State, stop: Callable[[], bool] | None = None
                      ) -> Generator[Best, Iterable[Best], Control]:
+        """Tick state.tick from state.pose: yields each exchange's best, is sent back the
+        neighbours' bests, returns the Control. stop(): an anytime stop (realtime mode)."""
         t0 = time.perf_counter()
-        sc, sw = self.scenario, self.scenario.swarm
-        self.tick = tick
+        sc, sw, mpc = self.scenario, self.scenario.swarm, self.scenario.mpc
+        tick = self.tick = state.tick
         self.sent = 0
         for k in range(len(self.neighbours)):
             self._set_shift(k)
-        pose = self._pose = np.array(pose, dtype=float)
+        self.sense(state)
+        pose = self._pose = np.array(state.pose, dtype=float)
         ref = sc.reference.poses(tick * sc.dt + self.horizon_times)
         warm = shift_plan(self.plan) if tick > 0 else self.plan.copy()
         self.compute_s = time.perf_counter() - t0
@@ -108,17 +122,19 @@ class Agent:
         t0 = time.perf_counter()
 
         seeds = [warm] + self.neighbour_seeds(tick)
-        swarm = self.swarm = cpso.initial_swarm(seeds, self.lo, self.hi, sw.particles, self.rng)
+        b = self.bounds
+        swarm = self.swarm = cpso.initial_swarm(seeds, b.lo, b.hi, sw.particles, self.rng)
         costs = np.empty(last := self.generations)
         spreads = np.empty(last)
         r = np.empty((2,) + swarm.x.shape)
-        coef, every = self.coef, sw.exchange_every
+        every = sw.exchange_every
         for g in range(1, last + 1):
-            coef[1] = self.inertia[g - 1]
             self.rng.random(out=r)  # r1, r2 per particle and dimension (eq. 3)
-            spreads[g - 1], cost = cpso.generation(
-                swarm.arrays, swarm.pbest_cost, swarm.gbest_index, pose, ref, self.offset,
-                self.nb_poses, self.nb_plans, self.nb_shifts, self.nb_offsets, coef, self.box, r,
+            spreads[g - 1], cost, swarm.best = cpso.generation(
+                swarm.x, swarm.v, swarm.pbest, swarm.pbest_cost, swarm.best, pose, ref, self.offset,
+                self.nb_poses, self.nb_plans, self.nb_shifts, self.nb_offsets,
+                self.sensed, self.sensed_nb, self.obstacles, self.keep,
+                mpc.prediction_dt, self.P, self.Q, self.inertia[g - 1], sw.c1, sw.c2, b.lo, b.hi, b.vmax, r,
                 g < last)
             costs[g - 1] = cost
             final = g == last or (stop is not None and stop())

@@ -8,7 +8,14 @@ The optimiser is a few pure steps over one swarm state, each compiled and usable
 move into one compiled call: the hot path, ~300 calls per control step of the paper
 scenario. The exchange of global bests happens between calls, outside.
 
-Swarm arrays are dimension-major, (D, P): the loops run over contiguous particles.
+Algorithm 1 moves the swarm after every evaluation; the move after the last one is never
+evaluated (the step ends with the global best), so it is not made: G evaluations and G - 1
+moves, move l with inertia w_l falling linearly from w_1 to w_G (0.9 to 0.4; the last move
+made is w_{G-1}), the r1, r2 of every generation drawn as Algorithm 1 draws them.
+
+Swarm arrays are dimension-major, (D, P): the loops run over contiguous particles. The
+compiled steps take each array by name (a NamedTuple argument would cost a few
+microseconds of unboxing per call here, 2 ms a control step).
 """
 
 from __future__ import annotations
@@ -18,41 +25,47 @@ from dataclasses import dataclass
 import numpy as np
 from numba import njit
 
-from broker_free_sim.cost import coupling, swarm_cost_into
+from broker_free_sim.cost import coupling, keep_clear_of, swarm_cost_into
 from broker_free_sim.model import rollout_swarm_into
 
 
 @dataclass
 class SwarmState:
-    """Positions, velocities, personal bests stacked in arrays (3, D, P), and their costs."""
+    """One swarm, each array (D, P): positions x, velocities v, personal bests pbest; the
+    personal bests' costs (P,) and the column of the global best."""
 
-    arrays: np.ndarray
-    pbest_cost: np.ndarray  # (P,)
-    gbest_index: np.ndarray  # (1,) int64: column of the global best in pbest
-
-    @property
-    def x(self) -> np.ndarray:
-        return self.arrays[0]
-
-    @property
-    def v(self) -> np.ndarray:
-        return self.arrays[1]
-
-    @property
-    def pbest(self) -> np.ndarray:
-        return self.arrays[2]
+    x: np.ndarray
+    v: np.ndarray
+    pbest: np.ndarray
+    pbest_cost: np.ndarray
+    best: int = 0
 
     @property
     def gbest(self) -> np.ndarray:
-        return self.arrays[2, :, self.gbest_index[0]].copy()
+        return self.pbest[:, self.best].copy()
 
     @property
     def gbest_cost(self) -> float:
-        return float(self.pbest_cost[self.gbest_index[0]])
+        return float(self.pbest_cost[self.best])
 
     def positions(self) -> np.ndarray:
         """Particles as rows, (P, D)."""
-        return self.arrays[0].T
+        return self.x.T
+
+
+@dataclass(frozen=True)
+class Bounds:
+    """Per dimension of a plan: its lower and upper bound and the velocity limit."""
+
+    lo: np.ndarray
+    hi: np.ndarray
+    vmax: np.ndarray
+
+    @classmethod
+    def of(cls, lo, hi, velocity_limit: float) -> "Bounds":
+        """The bounds lo..hi with a velocity limit of `velocity_limit` x each range."""
+        lo, hi = np.array(lo, float), np.array(hi, float)
+        return cls(lo, hi, velocity_limit * (hi - lo))
 
 
 def bounds(horizon: int, v_max: float, omega_max: float):
@@ -60,11 +73,6 @@ def bounds(horizon: int, v_max: float, omega_max: float):
     h = horizon - 1
     hi = np.concatenate([np.full(h, v_max), np.full(h, omega_max)])
     return -hi, hi
-
-
-def make_box(lo, hi, velocity_limit: float) -> np.ndarray:
-    """(3, D): lower bounds, upper bounds, per-dimension velocity limit (fraction of range)."""
-    return np.stack([lo, hi, velocity_limit * (hi - lo)])
 
 
 def inertia(generation: int, generations: int, w_start: float, w_end: float) -> float:
@@ -81,44 +89,40 @@ def initial_swarm(seeds, lo, hi, particles: int, rng: np.random.Generator) -> Sw
     stream does not depend on how many neighbours it has. Velocities start at zero.
     """
     d = lo.shape[0]
-    arrays = np.zeros((3, d, particles))
-    arrays[0] = rng.uniform(lo[:, None], hi[:, None], size=(d, particles))
+    x = rng.uniform(lo[:, None], hi[:, None], size=(d, particles))
     for i, s in enumerate(seeds[:particles]):
-        arrays[0, :, i] = np.clip(s, lo, hi)
-    arrays[2] = arrays[0]
-    return SwarmState(arrays, np.full(particles, np.inf), np.zeros(1, np.int64))
+        x[:, i] = np.clip(s, lo, hi)
+    return SwarmState(x, np.zeros((d, particles)), x.copy(), np.full(particles, np.inf))
 
 
 @njit(cache=True)
-def _update_bests(arrays, costs, pbest_cost, gbest_index):
-    x, pbest = arrays[0], arrays[2]
+def _update_bests(x, pbest, pbest_cost, costs, best):
+    """Personal bests from this generation's costs; returns the global best's column."""
     d, n = x.shape
     for p in range(n):
         if costs[p] < pbest_cost[p]:
             pbest_cost[p] = costs[p]
             for i in range(d):
                 pbest[i, p] = x[i, p]
-    g = gbest_index[0]
     for p in range(n):
-        if pbest_cost[p] < pbest_cost[g]:
-            g = p
-    gbest_index[0] = g
+        if pbest_cost[p] < pbest_cost[best]:
+            best = p
+    return best
 
 
 @njit(cache=True)
-def _move(arrays, gbest_index, w, c1, c2, box, r):
-    """eq. 3 then eq. 2; box rows: lower bound, upper bound, velocity limit; r (2, D, P)."""
-    x, v, pbest = arrays[0], arrays[1], arrays[2]
-    g = gbest_index[0]
+def _move(x, v, pbest, best, w, c1, c2, lo, hi, vmax, r):
+    """eq. 3 then eq. 2, r1 = r[0], r2 = r[1] (each (D, P)); velocities clamped to vmax,
+    positions clipped to [lo, hi]."""
     d, n = x.shape
     for i in range(d):
-        lo, hi, vmax, gb = box[0, i], box[1, i], box[2, i], pbest[i, g]
+        low, high, limit, gb = lo[i], hi[i], vmax[i], pbest[i, best]
         for p in range(n):
             xp = x[i, p]
             vel = w * v[i, p] + c1 * r[0, i, p] * (pbest[i, p] - xp) + c2 * r[1, i, p] * (gb - xp)
-            vel = min(max(vel, -vmax), vmax)
+            vel = min(max(vel, -limit), limit)
             v[i, p] = vel
-            x[i, p] = min(max(xp + vel, lo), hi)
+            x[i, p] = min(max(xp + vel, low), high)
 
 
 @njit(cache=True, fastmath=True)  # telemetry only: reassociation is harmless here
@@ -137,11 +141,11 @@ def _spread(x):
 
 
 def update_bests(state: SwarmState, costs) -> None:
-    _update_bests(state.arrays, np.asarray(costs, float), state.pbest_cost, state.gbest_index)
+    state.best = _update_bests(state.x, state.pbest, state.pbest_cost, np.asarray(costs, float), state.best)
 
 
-def move(state: SwarmState, w: float, c1: float, c2: float, box: np.ndarray, r: np.ndarray) -> None:
-    _move(state.arrays, state.gbest_index, w, c1, c2, box, r)
+def move(state: SwarmState, w: float, c1: float, c2: float, b: Bounds, r: np.ndarray) -> None:
+    _move(state.x, state.v, state.pbest, state.best, w, c1, c2, b.lo, b.hi, b.vmax, r)
 
 
 @njit(cache=True)
@@ -166,21 +170,25 @@ def neighbour_states(poses, plans, shifts, dt, n_states):
 
 
 @njit(cache=True, nogil=True)  # Zenoh's receive thread may run while a generation computes
-def generation(arrays, pbest_cost, gbest_index, pose, ref, offset, nb_poses, nb_plans,
-               nb_shifts, nb_offsets, coef, box, r, do_move):
+def generation(x, v, pbest, pbest_cost, best, pose, ref, offset, nb_poses, nb_plans, nb_shifts, nb_offsets,
+               sensed, sensed_nb, obstacles, keep, dt, P, Q, w, c1, c2, lo, hi, vmax, r, do_move):
     """One generation l: evaluate against the neighbours' bests of l-1, update bests, move.
 
-    coef = [dT, w, c1, c2, P_x, P_y, P_theta, Q_x, Q_y, Q_theta]. Returns the spread of
-    the positions evaluated and the global best's cost.
+    The swarm (x, v, pbest, pbest_cost, best) as in SwarmState; the neighbours' poses,
+    plans, plan ages in prediction steps (shifts, -1: none usable) and slots; the robots
+    it senses (their constant-velocity tracks (n, N, 2), and which neighbour each is, -1
+    for none), the obstacles and keep-clear weights (safety.Safety.kernel_*); the cost's
+    dT, P and Q; the move's inertia w, c1, c2, bounds lo, hi, velocity limit vmax and
+    draws r (2, D, P). Returns the spread of the positions evaluated, the global best's
+    cost and its column.
     """
-    dt = coef[0]
     nb_states = neighbour_states(nb_poses, nb_plans, nb_shifts, dt, ref.shape[0])
-    a, b, c = coupling(ref, coef[4:7], coef[7:10], nb_states, nb_offsets, nb_shifts >= 0)
-    x = arrays[0]
+    terms = coupling(ref, P, Q, nb_states, nb_offsets, nb_shifts >= 0)
+    others = keep_clear_of(nb_states, nb_shifts, sensed, sensed_nb, keep)
     costs = np.empty(x.shape[1])
-    swarm_cost_into(pose, x, dt, ref, offset, a, b, c, costs)
+    swarm_cost_into(pose, x, dt, ref, offset, terms, others, obstacles, keep, costs)
     spread = _spread(x)
-    _update_bests(arrays, costs, pbest_cost, gbest_index)
+    best = _update_bests(x, pbest, pbest_cost, costs, best)
     if do_move:
-        _move(arrays, gbest_index, coef[1], coef[2], coef[3], box, r)
-    return spread, pbest_cost[gbest_index[0]]
+        _move(x, v, pbest, best, w, c1, c2, lo, hi, vmax, r)
+    return spread, pbest_cost[best], best

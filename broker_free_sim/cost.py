@@ -1,21 +1,29 @@
-"""The cost J_j of paper eq. 8, batched over a whole swarm.
+"""The cost J_j of paper eq. 8, batched over a whole swarm, and the keep-clear terms.
 
-  J_j = sum_k ||X~_j(k)||_P^2 + sum_{i in N_j} sum_k ||X~_j(k) - X~_i(k)||_Q^2,
+  J_j = sum_k ||X~_j(k)||_P^2 + sum_{i in N_j} sum_k ||X~_j(k) - X~_i(k)||_Q^2 + avoidance,
   X~_j = [x_r + p_xj - x_j, y_r + p_yj - y_j, wrap(theta_r - theta_j)].
 
 The neighbour terms depend on the particle only through X~_j, so they are expanded
 once per generation into  sum_k sum_c (A_c e_c - B_kc) e_c + C  with A = P + n Q,
 B = 2 Q sum_i e_i, C = sum_i sum_k Q e_i^2: three multiply-adds per predicted state.
+
+Avoidance (broker_free_sim/safety.py, zero without bodies and obstacles): squared hinges
+on the distance of each predicted position k = 1..N-1 from the other robots' predicted
+positions (`others`) and from the obstacles' segments, in the same pass.
 """
 
 from __future__ import annotations
 
+import math
+from collections import namedtuple
+
 import numpy as np
 from numba import njit
 
-import math
-
 from broker_free_sim.model import advance, rollout_swarm_into, wrap_angle
+
+# The particle-independent part of eq. 8: sum_k sum_c (quadratic_c e_c - linear_kc) e_c + constant.
+Coupling = namedtuple("Coupling", ["quadratic", "linear", "constant"])
 
 
 @njit(cache=True, inline="always")
@@ -29,7 +37,7 @@ def errors_into(states, ref, offset, out):
 
 @njit(cache=True)
 def coupling(ref, weights_p, weights_q, nb_states, nb_offsets, nb_active):
-    """The particle-independent part of eq. 8: (A (3,), B (N, 3), C)."""
+    """The particle-independent part of eq. 8: Coupling(A (3,), B (N, 3), C) over the active neighbours."""
     n_states = ref.shape[0]
     a = np.empty(3)
     b = np.zeros((n_states, 3))
@@ -47,17 +55,39 @@ def coupling(ref, weights_p, weights_q, nb_states, nb_offsets, nb_active):
                 c += weights_q[d] * e[k, d] * e[k, d]
     for d in range(3):
         a[d] = weights_p[d] + n * weights_q[d]
-    return a, b, c
+    return Coupling(a, b, c)
+
+
+NO_OTHERS = np.zeros((0, 1, 2))
+NO_KEEP = np.zeros(4)  # safety.Safety.kernel_weights of a run without avoidance
+
+
+@njit(cache=True, inline="always")
+def hinge2(dx, dy, reach):
+    """max(0, reach - |(dx, dy)|)^2: the squared hinge of keeping `reach` away."""
+    h = max(0.0, reach - math.sqrt(dx * dx + dy * dy))
+    return h * h
+
+
+@njit(cache=True, inline="always")
+def segment_offset(px, py, obstacle):
+    """(dx, dy) from an obstacle's segment (a kernel row: ax, ay, ex, ey, 1/|e|^2, reach) to a point."""
+    dx, dy = px - obstacle[0], py - obstacle[1]
+    t = min(max((dx * obstacle[2] + dy * obstacle[3]) * obstacle[4], 0.0), 1.0)
+    return dx - t * obstacle[2], dy - t * obstacle[3]
 
 
 @njit(cache=True)
-def swarm_cost_into(pose, plans, dt, ref, offset, a, b, c, out):
+def swarm_cost_into(pose, plans, dt, ref, offset, terms, others, obstacles, keep, out):
     """J_j of every plan in plans (D, P) into out (P,): rollout and cost in one pass.
 
-    The loop over particles is innermost and branch-free so that it vectorises.
+    terms: the Coupling of the neighbours; others (n, N, 2): the predicted positions of the robots to keep clear of; obstacles
+    (n, 6) and keep (4,): safety.Safety.kernel_obstacles() and kernel_weights(). The loops
+    over particles are innermost and branch-free so that they vectorise.
     """
     d, n_particles = plans.shape
     h = d // 2
+    a, b, c = terms.quadratic, terms.linear, terms.constant
     x = np.full(n_particles, pose[0])
     y = np.full(n_particles, pose[1])
     th = np.full(n_particles, pose[2])
@@ -70,6 +100,9 @@ def swarm_cost_into(pose, plans, dt, ref, offset, a, b, c, out):
     for p in range(n_particles):
         out[p] = j0
     ax, ay, at = a[0], a[1], a[2]  # locals: loads the vectoriser need not re-check for aliasing
+    reach, w_sep, w_clr = keep[0], keep[1], keep[2]
+    n_others = others.shape[0] if reach > 0.0 else 0
+    n_obstacles = obstacles.shape[0] if w_clr > 0.0 else 0
     for k in range(h):
         rx, ry, rt = ref[k + 1, 0] + offset[0], ref[k + 1, 1] + offset[1], ref[k + 1, 2]
         bx, by, bt = b[k + 1, 0], b[k + 1, 1], b[k + 1, 2]
@@ -79,46 +112,110 @@ def swarm_cost_into(pose, plans, dt, ref, offset, a, b, c, out):
             x[p], y[p], th[p], cth[p], sth[p] = xp, yp, tp, cp, sp
             ex, ey, et = rx - xp, ry - yp, wrap_angle(rt - tp)
             out[p] += (ax * ex - bx) * ex + (ay * ey - by) * ey + (at * et - bt) * et
+        for o in range(n_others):
+            ox, oy = others[o, k + 1, 0], others[o, k + 1, 1]
+            for p in range(n_particles):
+                out[p] += w_sep * hinge2(x[p] - ox, y[p] - oy, reach)
+        for q in range(n_obstacles):
+            obstacle = obstacles[q]
+            for p in range(n_particles):
+                dx, dy = segment_offset(x[p], y[p], obstacle)
+                out[p] += w_clr * hinge2(dx, dy, obstacle[5])
 
 
-def swarm_cost(pose, plans, dt, ref, offset, weights_p, weights_q, nb_states, nb_offsets):
-    """J_j (P,) of plans (P, D) against the neighbours' predicted states (n, N, 3)."""
-    plans_t = np.ascontiguousarray(np.asarray(plans, float).T)
-    n_states = ref.shape[0]
-    nb_states = np.asarray(nb_states, dtype=float).reshape(-1, n_states, 3)
-    a, b, c = coupling(ref, np.asarray(weights_p, float), np.asarray(weights_q, float), nb_states,
-                       np.asarray(nb_offsets, float).reshape(-1, 2), np.ones(len(nb_states), np.bool_))
-    out = np.empty(plans_t.shape[1])
-    swarm_cost_into(np.asarray(pose, float), plans_t, dt, ref,
-                    np.asarray(offset, float), a, b, c, out)
+@njit(cache=True)
+def keep_clear_of(nb_states, nb_shifts, sensed, sensed_nb, keep):
+    """The predicted positions (n, N, 2) a robot keeps clear of: each neighbour's from its
+    usable plan, and each sensed robot's constant-velocity track (n_s, N, 2) unless it is a
+    neighbour with a usable plan (sensed_nb: its neighbour index, -1 for none). None while
+    the cost keeps robots apart in no way (keep[0], the separation's reach, is 0)."""
+    n_states = nb_states.shape[1]
+    if keep[0] <= 0.0:
+        return np.zeros((0, n_states, 2))
+    count = 0
+    for i in range(nb_shifts.shape[0]):
+        count += nb_shifts[i] >= 0
+    for s in range(sensed.shape[0]):
+        count += sensed_nb[s] < 0 or nb_shifts[sensed_nb[s]] < 0
+    out = np.empty((count, n_states, 2))
+    n = 0
+    for i in range(nb_shifts.shape[0]):
+        if nb_shifts[i] >= 0:
+            out[n] = nb_states[i, :, :2]
+            n += 1
+    for s in range(sensed.shape[0]):
+        if sensed_nb[s] < 0 or nb_shifts[sensed_nb[s]] < 0:
+            out[n] = sensed[s]
+            n += 1
     return out
 
 
-def robot_costs(poses, plans, ref, offsets, neighbours, weights_p, weights_q, dt) -> tuple[np.ndarray, np.ndarray]:
+def swarm_cost(pose, plans, dt, ref, offset, weights_p, weights_q, nb_states, nb_offsets, safety=None,
+               others=None):
+    """J_j (P,) of plans (P, D) against the neighbours' predicted states (n, N, 3); with a
+    safety.Safety, keeping clear of the positions `others` (n, N, 2) and its obstacles."""
+    plans_t = np.ascontiguousarray(np.asarray(plans, float).T)
+    n_states = ref.shape[0]
+    nb_states = np.asarray(nb_states, dtype=float).reshape(-1, n_states, 3)
+    terms = coupling(ref, np.asarray(weights_p, float), np.asarray(weights_q, float), nb_states,
+                     np.asarray(nb_offsets, float).reshape(-1, 2), np.ones(len(nb_states), np.bool_))
+    out = np.empty(plans_t.shape[1])
+    others = NO_OTHERS if others is None else np.ascontiguousarray(others, float).reshape(-1, n_states, 2)
+    obstacles, keep = _kernel_safety(safety)
+    swarm_cost_into(np.asarray(pose, float), plans_t, dt, ref, np.asarray(offset, float), terms, others,
+                    obstacles, keep, out)
+    return out
+
+
+def _kernel_safety(safety) -> tuple[np.ndarray, np.ndarray]:
+    if safety is None or not safety.active:
+        return np.zeros((0, 6)), NO_KEEP
+    return safety.kernel_obstacles(), safety.kernel_weights()
+
+
+def robot_costs(poses, plans, ref, offsets, neighbours, weights_p, weights_q, dt, safety=None, tracks=None,
+                track_owner=None) -> tuple[np.ndarray, np.ndarray]:
     """Each robot's J_j (M,) when every robot follows its plan (M, D) from its pose (M, 3),
-    against its neighbours' actual plans; and the predicted states (M, N, 3) of all."""
+    against its neighbours' actual plans; and the predicted states (M, N, 3) of all. With a
+    safety.Safety, J_j keeps clear of its neighbours' predicted positions, of the tracks
+    (T, N, 2) whose track_owner (T,) is j (the robots it senses, at constant velocity),
+    and of the obstacles."""
     m, d = len(plans), np.shape(plans)[1]
+    n_states = d // 2 + 1
     nb_ptr = np.zeros(m + 1, np.int64)
     nb_ptr[1:] = np.cumsum([len(nb) for nb in neighbours])
     nb_index = np.array([i for nb in neighbours for i in nb], np.int64)
-    states = np.empty((m, d // 2 + 1, 3))
+    states = np.empty((m, n_states, 3))
     costs = np.empty(m)
+    obstacles, keep = _kernel_safety(safety)
+    if tracks is None or len(tracks) == 0:
+        tracks, track_owner = np.zeros((0, n_states, 2)), np.zeros(0, np.int64)
     _robot_costs(np.asarray(poses, float), np.ascontiguousarray(plans, float), dt, np.asarray(ref, float),
                  np.array(offsets, float), nb_index, nb_ptr, np.asarray(weights_p, float),
-                 np.asarray(weights_q, float), states, costs)
+                 np.asarray(weights_q, float), np.ascontiguousarray(tracks, float),
+                 np.asarray(track_owner, np.int64), obstacles, keep, states, costs)
     return costs, states
 
 
 @njit(cache=True)
-def _robot_costs(poses, plans, dt, ref, offsets, nb_index, nb_ptr, weights_p, weights_q, states, costs):
+def _robot_costs(poses, plans, dt, ref, offsets, nb_index, nb_ptr, weights_p, weights_q, tracks, track_owner,
+                 obstacles, keep, states, costs):
     m, d = plans.shape
-    buf = np.empty((d // 2 + 1, 3, 1))
+    n_states = d // 2 + 1
+    buf = np.empty((n_states, 3, 1))
     for j in range(m):
         rollout_swarm_into(poses[j], plans[j].copy().reshape(d, 1), dt, buf)
         states[j] = buf[:, :, 0]
     out = np.empty(1)
     for j in range(m):
         nb = nb_index[nb_ptr[j]:nb_ptr[j + 1]]
-        a, b, c = coupling(ref, weights_p, weights_q, states[nb], offsets[nb], np.ones(len(nb), np.bool_))
-        swarm_cost_into(poses[j], plans[j].copy().reshape(d, 1), dt, ref, offsets[j], a, b, c, out)
+        terms = coupling(ref, weights_p, weights_q, states[nb], offsets[nb], np.ones(len(nb), np.bool_))
+        own = np.flatnonzero(track_owner == j)
+        others = np.empty((len(nb) + len(own), n_states, 2))
+        for i in range(len(nb)):
+            others[i] = states[nb[i], :, :2]
+        for i in range(len(own)):
+            others[len(nb) + i] = tracks[own[i]]
+        swarm_cost_into(poses[j], plans[j].copy().reshape(d, 1), dt, ref, offsets[j], terms, others, obstacles,
+                        keep, out)
         costs[j] = out[0]

@@ -106,12 +106,16 @@ PER_LINK = ("=neighbours",)
 
 @dataclass(frozen=True, slots=True)
 class State:
-    """Plant -> agent j: the pose of robot j at tick k."""
+    """Plant -> agent j: the pose of robot j at tick k, and what it senses of the others:
+    the robots within safety.sense_radius of it, each with its pose and speed (x, y, theta,
+    v: the input applied over the last tick)."""
 
     robot: int = spec(ROBOT)
     tick: int = spec(COUNT)
     t: float = spec(Real(nonneg=True))
     pose: np.ndarray = spec(Pose())
+    sensed_ids: np.ndarray = spec(Ints((None,), robot_ids=True), default_factory=_ints0)
+    sensed: np.ndarray = spec(Floats(("=sensed_ids", 4)), default_factory=_floats0(0, 4))
 
     def key(self) -> str:
         return f"state/{self.robot}"
@@ -212,7 +216,8 @@ class Metrics:
     control or no longer predicted i. Both are the same in either runtime. The gaps (every
     scenario gap_every ticks, NaN at the others): how far the plans followed are from the
     joint optimum of the team cost and of the game's potential, and the Nash gap (see
-    agents/central.py GapMeter).
+    agents/gaps.py GapMeter). The safety metrics (broker_free_sim/safety.py) are those of
+    the true poses at k.
     """
 
     tick: int = spec(COUNT)
@@ -224,6 +229,9 @@ class Metrics:
     optimality_gap: float = spec(Real(nonneg=True, nan=True))  # NaN: not measured at this tick
     potential_gap: float = spec(Real(nonneg=True, nan=True))
     nash_gap: float = spec(Real(nonneg=True, nan=True))
+    min_separation: float = spec(Real(nonneg=True, nan=True))  # smallest centre distance of two robots (NaN: one robot)
+    min_clearance: float = spec(Real(nan=True))  # smallest gap from a body to an obstacle (NaN: none; < 0: inside)
+    collisions: np.ndarray = spec(Ints((None, 3), lo=-1))  # contacts that begin at k: robot, other robot, obstacle (-1: none)
     slot_error: np.ndarray = spec(Floats(("robots",), nonneg=True))  # distance of each robot from its slot
     reference: np.ndarray = spec(Pose())  # X_r at t
     poses: np.ndarray = spec(Floats(("robots", 3)))

@@ -15,15 +15,18 @@ from broker_free_sim.cost import robot_costs
 from broker_free_sim.messages import Control, Metrics, State
 from broker_free_sim.metrics import formation_metrics
 from broker_free_sim.model import step as model_step
+from broker_free_sim.safety import SafetyMeter, sensed_states, sensing_tracks
 from broker_free_sim.scenario import Scenario
 
 
 class Plant:
     def __init__(self, scenario: Scenario, gaps=None):
-        """gaps: measure(tick, poses, plans) -> (optimality, potential, Nash gap), called every
-        scenario.gap_every ticks (agents.central.GapMeter, handed in by the runtime)."""
+        """gaps: measure(tick, poses, plans, speeds) -> (optimality, potential, Nash gap), called
+        every scenario.gap_every ticks (agents.gaps.GapMeter, handed in by the runtime)."""
         self.scenario, self.gaps = scenario, gaps
         self.poses = np.array(scenario.initial_poses, dtype=float)
+        self.speeds = np.zeros(scenario.robots)  # v applied over the last tick: what sensing reports
+        self.safety = SafetyMeter(scenario.safety, scenario.robots)
         self.tick = 0
         m = scenario.robots
         self.last_plan: list[tuple[int, np.ndarray] | None] = [None] * m  # (tick, plan) per robot
@@ -43,7 +46,9 @@ class Plant:
         return self.tick >= self.scenario.ticks
 
     def states(self) -> list[State]:
-        return [State(j, self.tick, self.t, self.poses[j].copy()) for j in range(self.scenario.robots)]
+        """Each robot's pose, and what it senses of the others (safety.sense_radius)."""
+        sensed = sensed_states(self.poses, self.speeds, self.scenario.safety)
+        return [State(j, self.tick, self.t, self.poses[j].copy(), *sensed[j]) for j in range(self.scenario.robots)]
 
     def fallback_plan(self, robot: int) -> np.ndarray:
         """What the robot does without a new control: the rest of its last plan, then standstill."""
@@ -70,13 +75,15 @@ class Plant:
         sc, m = self.scenario, self.scenario.robots
         ref = sc.reference.poses(self.t)
         e_t, e_f, slots = formation_metrics(self.poses, sc.offsets, ref, sc.neighbours)
+        separation, clearance = self.safety.measure(self.tick, self.t, self.poses)
+        contacts = self.safety.onsets_now
         poses = self.poses.copy()
         fresh = {j: c for j, c in controls.items() if c.tick == self.tick}
         plans = np.array([fresh[j].plan if j in fresh else self.fallback_plan(j) for j in range(m)])
         closed_loop_cost, prediction_error = self.evaluate(poses, plans, fresh)
         gaps = (math.nan,) * 3
         if self.gaps is not None and sc.gap_every and self.tick % sc.gap_every == 0:
-            gaps = self.gaps.measure(self.tick, poses, plans)
+            gaps = self.gaps.measure(self.tick, poses, plans, self.speeds)
         h = self.plan_len // 2
         inputs = plans[:, [0, h]]
         fell_back = np.array([j not in fresh for j in range(m)], np.int64)
@@ -84,8 +91,9 @@ class Plant:
             if j in fresh:
                 self.last_plan[j] = (self.tick, fresh[j].plan)
             self.poses[j] = model_step(self.poses[j], inputs[j, 0], inputs[j, 1], sc.dt)
-        record = Metrics(self.tick, self.t, e_t, e_f, closed_loop_cost, prediction_error, *gaps, slots, ref, poses,
-                         inputs, fell_back)
+        self.speeds = inputs[:, 0].copy()
+        record = Metrics(self.tick, self.t, e_t, e_f, closed_loop_cost, prediction_error, *gaps, separation,
+                         clearance, contacts, slots, ref, poses, inputs, fell_back)
         self.fallback_ticks += fell_back
         self.tick += 1
         return record
@@ -93,9 +101,11 @@ class Plant:
     def evaluate(self, poses, plans, fresh) -> tuple[float, np.ndarray]:
         """The tick's closed-loop cost and per-link prediction errors (see Metrics)."""
         sc = self.scenario
+        mpc = sc.mpc
         ref = sc.reference.poses(self.t + self.horizon_times)
-        costs, states = robot_costs(poses, plans, ref, sc.offsets, sc.neighbours, *self.weights,
-                                    sc.mpc.prediction_dt)
+        tracks, owner = sensing_tracks(poses, self.speeds, sc.neighbours, sc.safety, mpc.horizon, mpc.prediction_dt)
+        costs, states = robot_costs(poses, plans, ref, sc.offsets, sc.neighbours, *self.weights, mpc.prediction_dt,
+                                    sc.safety, tracks, owner)
         errors = np.full(len(self.links), np.nan)
         for n, (i, j) in enumerate(self.links):
             c = fresh.get(j)

@@ -1,6 +1,7 @@
 """Reference paths X_r(t) = (x_r, y_r, theta_r), evaluated for whole arrays of times.
 
-theta_r is atan2(dy_r/dt, dx_r/dt) from the analytic derivative (paper, section 3.4).
+theta_r is atan2(dy_r/dt, dx_r/dt) from the analytic derivative (paper, section 3.4);
+a fixed reference point has the heading it is given.
 """
 
 from __future__ import annotations
@@ -17,6 +18,7 @@ KINDS: dict[str, dict[str, object]] = {
     "line": {"start": (0.0, 0.0), "heading": 0.0, "speed": 0.1},
     "lemniscate": {"center": (0.0, 0.0), "scale": 1.0, "angular_speed": 0.05},
     "waypoints": {"points": [], "speed": 0.1},
+    "fixed": {"point": (0.0, 0.0), "heading": 0.0},
 }
 
 
@@ -74,5 +76,13 @@ def _waypoints(p, t):
     return pos[..., 0], pos[..., 1], u[..., 0], u[..., 1]
 
 
+def _fixed(p, t):
+    """A point that does not move; its "velocity" is the unit vector of its heading, which
+    only the heading is taken from."""
+    x, y = p["point"]
+    h = p["heading"]
+    return np.full_like(t, x), np.full_like(t, y), np.full_like(t, np.cos(h)), np.full_like(t, np.sin(h))
+
+
 _PATHS = {"sinusoid": _sinusoid, "circle": _circle, "line": _line,
-          "lemniscate": _lemniscate, "waypoints": _waypoints}
+          "lemniscate": _lemniscate, "waypoints": _waypoints, "fixed": _fixed}

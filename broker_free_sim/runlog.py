@@ -39,9 +39,10 @@ class RunLog:
     def add(self, metrics: Metrics) -> None:
         """The row of one tick's record (the plant's Metrics)."""
         per_robot = np.column_stack([metrics.poses, metrics.inputs]).ravel().tolist()
-        gaps = [None if math.isnan(g) else g for g in (metrics.optimality_gap, metrics.potential_gap, metrics.nash_gap)]
+        maybe = [None if math.isnan(g) else g for g in (metrics.optimality_gap, metrics.potential_gap, metrics.nash_gap,
+                                                        metrics.min_separation, metrics.min_clearance)]
         row = [metrics.tick, metrics.t, metrics.e_T, metrics.e_F, metrics.closed_loop_cost,
-               _nanmean(metrics.prediction_error), *gaps] + per_robot
+               _nanmean(metrics.prediction_error), *maybe] + per_robot
         self.rows.append(row)
         self.link_errors.append(metrics.prediction_error)
         if self._writer is not None:
@@ -100,8 +101,8 @@ class RunLog:
 
 
 TICK_COLUMNS = ("tick", "t", "e_T", "e_F", "closed_loop_cost", "prediction_error", "optimality_gap", "potential_gap",
-                "nash_gap")
-GAPS = TICK_COLUMNS[-3:]
+                "nash_gap", "min_separation", "min_clearance")
+GAPS = ("optimality_gap", "potential_gap", "nash_gap")
 
 
 def _nanmean(x) -> float | None:
@@ -142,8 +143,16 @@ def summary(log: RunLog, runtime: str, wall_time_s: float, step_times_s, **extra
         out.update({name: log.gap_stats(name) for name in GAPS})
     if not sc.network.faults.is_null:
         out["faults"] = sc.network.faults.to_dict()
-    out.update(extra)
+    out.update({k: v for k, v in extra.items() if v is not None})  # None: not this kind of run
     return out
+
+
+def safety_summary(meter, scenario) -> dict | None:
+    """summary.json's `safety` (broker_free_sim/safety.py SafetyMeter), for a run with bodies
+    or obstacles; its settings beside."""
+    if not scenario.safety.measured:
+        return None
+    return {**meter.summary(scenario.dt), "settings": scenario.safety.to_dict()}
 
 
 def write_outputs(out_dir: Path, log: RunLog, summary_dict: dict) -> None:

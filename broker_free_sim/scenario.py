@@ -16,6 +16,7 @@ import numpy as np
 
 from broker_free_sim import faults as faults_mod
 from broker_free_sim import formation, reference
+from broker_free_sim import safety as safety_mod
 from broker_free_sim.reference import Reference
 from broker_free_sim.validation import ScenarioError, Table, finite as _finite
 
@@ -105,6 +106,7 @@ class Scenario:
     swarm: Swarm = field(default_factory=Swarm)
     network: Network = field(default_factory=Network)
     recording: Recording = field(default_factory=Recording)
+    safety: safety_mod.Safety = field(default_factory=safety_mod.Safety)  # bodies, obstacles, keeping clear
     description: str = ""
     controller: str = "cpso"  # the paper's CPSO, or a centralised baseline (in-process): central-pso, central-opt
     gap_every: int = 0  # K: measure CPSO's optimality and Nash gaps every K ticks (0: never)
@@ -221,6 +223,7 @@ def from_dict(raw: dict) -> Scenario:
     gap_every = top.number("gap_every", Scenario.gap_every, lo=0, hi=1_000_000, integer=True)
     rt = top.table("robots")
     count = rt.number("count", 3, lo=1, hi=256, integer=True)
+    safety = safety_mod.parse(rt, top.get("obstacles", None), top.table("safety"))
     offsets, formation_name = _formation(top.table("formation"), count)
     ref = _reference(top.table("reference"))
     poses = _initial_poses(rt, count, offsets, ref, seed)
@@ -234,7 +237,7 @@ def from_dict(raw: dict) -> Scenario:
         arr.setflags(write=False)
     return Scenario(name=name, seed=seed, duration=duration, dt=dt, initial_poses=poses,
                     offsets=offsets, neighbours=neighbours, reference=ref, mpc=mpc, swarm=swarm,
-                    network=network, recording=recording, description=description, controller=controller,
+                    network=network, recording=recording, safety=safety, description=description, controller=controller,
                     gap_every=gap_every, formation_name=formation_name,
                     graph_name=graph_name, source=raw)
 

@@ -44,6 +44,12 @@ class Table:
             raise ScenarioError(self.name(key), v, kind + _range_text(lo, hi, lo_open))
         return v if integer else float(v)
 
+    def flag(self, key, default):
+        v = self.get(key, default)
+        if not isinstance(v, bool):
+            raise ScenarioError(self.name(key), v, "true or false")
+        return v
+
     def choice(self, key, default, allowed):
         v = self.get(key, default)
         if v not in allowed:

@@ -132,7 +132,7 @@ class AgentProcess:
                 self.tick_deadline = time.monotonic() + self.budget
                 stop = lambda: time.monotonic() >= self.tick_deadline  # noqa: E731
             t0 = time.monotonic()
-            control = run_steps({self.robot: self.agent.control_step(tick, state.pose, stop)}, self.exchange)
+            control = run_steps({self.robot: self.agent.control_step(state, stop)}, self.exchange)
             node.publish(control[self.robot])
             step_s = time.monotonic() - t0
             self.await_finals(tick)

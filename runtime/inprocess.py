@@ -15,15 +15,17 @@ from pathlib import Path
 import numpy as np
 
 from agents.agent import Agent, run_steps
-from agents.central import CentralController, GapMeter, JointProblem
+from agents.central import CentralController
 from agents.central import controls as central_controls
+from agents.gaps import GapMeter
+from agents.problem import JointProblem
 from broker_free_sim.bus import LocalBus
 from broker_free_sim.codec import wire_size
 from broker_free_sim.faults import FailureSchedule, link_model
 from broker_free_sim.inbox import Inbox, telemetry
 from broker_free_sim.messages import Control, Telemetry
 from broker_free_sim.plant import Plant
-from broker_free_sim.runlog import RunLog, TelemetryLog, summary, write_outputs
+from broker_free_sim.runlog import RunLog, TelemetryLog, safety_summary, summary, write_outputs
 from broker_free_sim.scenario import Scenario
 from broker_free_sim.timing import Timing
 from runtime.cli import Progress, summary_table
@@ -100,7 +102,7 @@ class InProcessRun:
         if self.central is not None:
             self.central_step(k)
         else:
-            steps = {j: a.control_step(k, self.states[j].pose) for j, a in enumerate(self.agents) if self.active[j]}
+            steps = {j: a.control_step(self.states[j]) for j, a in enumerate(self.agents) if self.active[j]}
             order = None if self.timing.lockstep else self.round_time  # equal paces: every round at once
             for j, control in run_steps(steps, self.exchange, order).items():
                 bus.publish(control)
@@ -115,8 +117,8 @@ class InProcessRun:
         """A centralised baseline's step: one joint plan from every robot's state, a control
         per robot, and per robot the solver's report."""
         poses = np.array([self.states[j].pose for j in range(self.scenario.robots)])
-        plans, report = self.central.control_step(k, poses)
-        problem = JointProblem.from_scenario(self.scenario, k, poses)
+        plans, report = self.central.control_step(k, poses, self.plant.speeds)
+        problem = JointProblem.from_scenario(self.scenario, k, poses, self.plant.speeds)
         for j, (v, omega, plan, cost, predictions) in enumerate(central_controls(problem, plans)):
             self.bus.publish(Control(j, k, v, omega, plan, cost, predictions))
             self.bus.publish(Telemetry(j, k, report["best_cost"], np.full(len(report["best_cost"]), np.nan),
@@ -152,6 +154,7 @@ def run_inprocess(scenario: Scenario, out_dir: Path, quiet: bool = False, record
         result = summary(run.log, "inprocess", time.perf_counter() - t0, run.step_times,
                          messages=run.telemetry.messages(run.plant.t), generations=run.telemetry.generations(),
                          fallback_ticks=int(run.plant.fallback_ticks.sum()),
+                         safety=safety_summary(run.plant.safety, scenario),
                          agent_events=run.failures.events)
         write_outputs(out_dir, run.log, result)
         if recorder is not None:

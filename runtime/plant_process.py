@@ -11,11 +11,11 @@ from __future__ import annotations
 import time
 from pathlib import Path
 
-from agents.central import GapMeter
+from agents.gaps import GapMeter
 from broker_free_sim.faults import FailureSchedule
 from broker_free_sim.messages import Control, Telemetry
 from broker_free_sim.plant import Plant
-from broker_free_sim.runlog import RunLog, TelemetryLog, percentiles_ms, summary, write_outputs
+from broker_free_sim.runlog import RunLog, TelemetryLog, percentiles_ms, safety_summary, summary, write_outputs
 from runtime.cli import Progress
 from runtime.node import Liveliness, Message, Node, log
 
@@ -101,6 +101,7 @@ class PlantProcess:
         return summary(self.log, "distributed", wall_s, self.step_times, step_time_ms=step,
                        messages=t.messages(self.plant.t, self.node.rejects.count), generations=t.generations(),
                        fallback_ticks=int(self.plant.fallback_ticks.sum()),
+                       safety=safety_summary(self.plant.safety, self.scenario),
                        deadline_misses=self.deadline_misses, agent_events=self.failures.events,
                        authenticated=self.node.authenticated)
 

@@ -1,4 +1,5 @@
-"""The centralised baselines (agents/central.py): costs, exact gradient, joint optimum, gaps, joint PSO."""
+"""The joint problem and the centralised baselines (agents/problem.py, solvers.py, gaps.py, central.py):
+costs, exact gradient, joint optimum, gaps, joint PSO."""
 
 import dataclasses
 import itertools
@@ -7,7 +8,7 @@ import math
 import numpy as np
 import pytest
 
-from agents import central
+from agents import central, gaps, problem, solvers
 from broker_free_sim import scenario
 from broker_free_sim.cost import swarm_cost
 from broker_free_sim.model import rollout, shift_plan
@@ -17,13 +18,13 @@ def paper_problem(tick=7, jitter=0.02, seed=0):
     sc = scenario.load(None)
     rng = np.random.default_rng(seed)
     poses = np.asarray(sc.initial_poses, float) + rng.uniform(-jitter, jitter, (sc.robots, 3))
-    return sc, central.JointProblem.from_scenario(sc, tick, poses)
+    return sc, problem.JointProblem.from_scenario(sc, tick, poses)
 
 
 def tiny_problem(Q=(0.5, 0.5, 0.2), v_max=0.5):
     """2 robots, N = 3 (D = 4 each), the reference running away so that v_max can bind."""
     ref = np.array([[0.3, 0.1, 0.2], [0.4, 0.15, 0.3], [0.55, 0.25, 0.5]])
-    return central.JointProblem(poses=[[0.0, 0.0, 0.0], [0.1, -0.1, 0.5]], ref=ref,
+    return problem.JointProblem(poses=[[0.0, 0.0, 0.0], [0.1, -0.1, 0.5]], ref=ref,
                                 offsets=[[0.0, 0.05], [0.0, -0.05]], neighbours=((1,), (0,)),
                                 P=[1.0, 1.0, 0.3], Q=Q, dt=0.5, v_max=v_max, omega_max=2.0)
 
@@ -48,23 +49,23 @@ def test_robot_costs_equal_the_agents_swarm_cost(graph):
     sc = scenario.load(None, {"robots.count": 4, "graph.kind": graph})
     rng = np.random.default_rng(1)
     poses = np.asarray(sc.initial_poses, float) + rng.uniform(-0.05, 0.05, (4, 3))
-    pr = central.JointProblem.from_scenario(sc, 3, poses)
+    pr = problem.JointProblem.from_scenario(sc, 3, poses)
     plans = random_plans(pr, rng, 0.3)
     want = []
     for j, nb in enumerate(pr.neighbours):
         nb_states = [rollout(pr.poses[i], plans[i], pr.dt) for i in nb]
         want.append(swarm_cost(pr.poses[j], plans[j][None], pr.dt, pr.ref, pr.offsets[j], pr.P, pr.Q,
                                nb_states, pr.offsets[list(nb)])[0])
-    got = central.robot_costs(pr, plans)
+    got = problem.robot_costs(pr, plans)
     np.testing.assert_allclose(got, want, rtol=1e-12)
-    assert central.team_cost(pr, plans) == pytest.approx(got.sum(), rel=1e-12)
+    assert problem.team_cost(pr, plans) == pytest.approx(got.sum(), rel=1e-12)
 
 
 def test_potential_counts_each_edge_once():
     _, pr = paper_problem()
     plans = random_plans(pr, np.random.default_rng(2), 0.2)
-    err_track = central.robot_costs(dataclasses.replace(pr, Q=np.zeros(3)), plans).sum()
-    s, phi = central.team_cost(pr, plans), central.team_cost(pr, plans, potential=True)
+    err_track = problem.robot_costs(dataclasses.replace(pr, Q=np.zeros(3)), plans).sum()
+    s, phi = problem.team_cost(pr, plans), problem.team_cost(pr, plans, potential=True)
     assert phi - err_track == pytest.approx((s - err_track) / 2, rel=1e-12)
 
 
@@ -74,13 +75,13 @@ def test_gradient_equals_central_finite_differences(potential):
     rng = np.random.default_rng(3)
     for _ in range(3):
         x = random_plans(pr, rng, 0.3).ravel()
-        f, g = central.team_cost_and_grad(pr, x, potential)
-        assert f == pytest.approx(central.team_cost(pr, x, potential))
+        f, g = problem.team_cost_and_grad(pr, x, potential)
+        assert f == pytest.approx(problem.team_cost(pr, x, potential))
         h, fd = 1e-6, np.empty_like(x)
         for i in range(x.size):
             e = np.zeros_like(x)
             e[i] = h
-            fd[i] = (central.team_cost(pr, x + e, potential) - central.team_cost(pr, x - e, potential)) / (2 * h)
+            fd[i] = (problem.team_cost(pr, x + e, potential) - problem.team_cost(pr, x - e, potential)) / (2 * h)
         np.testing.assert_allclose(g, fd, rtol=0, atol=1e-7 * np.abs(g).max())
 
 
@@ -88,8 +89,8 @@ def test_batched_swarm_costs_equal_the_single_plan_cost():
     _, pr = paper_problem()
     xs = np.stack([random_plans(pr, np.random.default_rng(s), 0.5).ravel() for s in range(7)], axis=1)
     for potential in (False, True):
-        got = central.joint_swarm_costs(pr, xs, potential)
-        want = [central.team_cost(pr, xs[:, p], potential) for p in range(xs.shape[1])]
+        got = problem.joint_swarm_costs(pr, xs, potential)
+        want = [problem.team_cost(pr, xs[:, p], potential) for p in range(xs.shape[1])]
         np.testing.assert_allclose(got, want, rtol=1e-13)
 
 
@@ -99,41 +100,41 @@ def test_batched_swarm_costs_equal_the_single_plan_cost():
 def test_minimise_joint_finds_the_tiny_problems_global_minimum():
     pr = tiny_problem()
     rng = np.random.default_rng(4)
-    sol = central.minimise_joint(pr, central.default_starts(pr, None, rng, n_random=2))
+    sol = solvers.minimise_joint(pr, solvers.default_starts(pr, None, rng, n_random=2))
     assert sol.converged and sol.starts_tried == 3 and sol.grad_norm < 1e-6
     assert np.all(sol.plans.ravel() >= pr.lo) and np.all(sol.plans.ravel() <= pr.hi)
     assert np.isclose(np.abs(sol.plans[:, :2]).max(), pr.v_max)  # a speed bound is active
     # No point of a 5^8 grid over the box does better ...
     axes = [np.linspace(lo, hi, 5) for lo, hi in zip(pr.lo, pr.hi)]
     grid = np.array(list(itertools.product(*axes))).T
-    assert central.joint_swarm_costs(pr, grid).min() >= sol.cost
+    assert problem.joint_swarm_costs(pr, grid).min() >= sol.cost
     # ... nor do many starts over the whole box.
-    many = central.minimise_joint(pr, [random_plans(pr, rng, 1.0) for _ in range(40)])
+    many = solvers.minimise_joint(pr, [random_plans(pr, rng, 1.0) for _ in range(40)])
     assert many.cost >= sol.cost * (1 - 1e-10)
 
 
 def test_default_starts_begin_with_the_shifted_previous_plan():
     pr = tiny_problem()
     prev = random_plans(pr, np.random.default_rng(5))
-    starts = central.default_starts(pr, prev, np.random.default_rng(0), n_random=3)
+    starts = solvers.default_starts(pr, prev, np.random.default_rng(0), n_random=3)
     assert len(starts) == 5
     np.testing.assert_array_equal(starts[0], [shift_plan(p) for p in prev])
     np.testing.assert_array_equal(starts[1], 0.0)
-    again = central.default_starts(pr, prev, np.random.default_rng(0), n_random=3)
+    again = solvers.default_starts(pr, prev, np.random.default_rng(0), n_random=3)
     np.testing.assert_array_equal(starts[4], again[4])  # seeded
 
 
 def test_optimality_gap_is_zero_at_the_optimum_and_never_negative():
     pr = tiny_problem()
-    sol = central.minimise_joint(pr, central.default_starts(pr, None, np.random.default_rng(6)))
-    assert abs(central.optimality_gap(pr, sol.plans, sol)) < 1e-9
+    sol = solvers.minimise_joint(pr, solvers.default_starts(pr, None, np.random.default_rng(6)))
+    assert abs(gaps.optimality_gap(pr, sol.plans, sol)) < 1e-9
     worse = pr.clip(sol.plans - 0.05).reshape(2, 4)
-    assert central.optimality_gap(pr, worse, sol) > 1e-4
+    assert gaps.optimality_gap(pr, worse, sol) > 1e-4
     # A "solution" worse than the plans judged (stopped after one iteration): the gap is
     # computed against a minimisation from the plans themselves, so it is ~0, not negative.
-    poor = central.minimise_joint(pr, [random_plans(pr, np.random.default_rng(7), 1.0)], maxiter=1)
+    poor = solvers.minimise_joint(pr, [random_plans(pr, np.random.default_rng(7), 1.0)], maxiter=1)
     assert poor.cost > sol.cost
-    gap = central.optimality_gap(pr, sol.plans, poor)
+    gap = gaps.optimality_gap(pr, sol.plans, poor)
     assert 0.0 <= gap < 1e-9
 
 
@@ -143,15 +144,15 @@ def test_optimality_gap_is_zero_at_the_optimum_and_never_negative():
 def test_best_response_minimises_its_own_cost_only():
     pr = tiny_problem()
     plans = random_plans(pr, np.random.default_rng(8))
-    before = central.robot_costs(pr, plans)
-    u, jmin = central.best_response(pr, 0, plans)
+    before = problem.robot_costs(pr, plans)
+    u, jmin = solvers.best_response(pr, 0, plans)
     after = plans.copy()
     after[0] = u
-    costs = central.robot_costs(pr, after)
+    costs = problem.robot_costs(pr, after)
     assert jmin == pytest.approx(costs[0], rel=1e-12) and jmin < before[0]
     assert np.all(u >= pr.lo[:4]) and np.all(u <= pr.hi[:4])
     # many starts for robot 0 alone do no better
-    best = min(central.best_response(pr, 0, plans, start=random_plans(pr, np.random.default_rng(s), 1.0)[0])[1]
+    best = min(solvers.best_response(pr, 0, plans, start=random_plans(pr, np.random.default_rng(s), 1.0)[0])[1]
                for s in range(10))
     assert best >= jmin * (1 - 1e-10)
 
@@ -159,14 +160,14 @@ def test_best_response_minimises_its_own_cost_only():
 def test_nash_gap_vanishes_at_the_potentials_minimum_only():
     pr = tiny_problem()
     rng = np.random.default_rng(9)
-    phi = central.minimise_joint(pr, central.default_starts(pr, None, rng), potential=True)
-    assert central.nash_gap(pr, phi.plans) < 1e-8
-    s_opt = central.minimise_joint(pr, central.default_starts(pr, None, rng))
-    assert central.nash_gap(pr, s_opt.plans) > 1e-6  # the team optimum is no equilibrium
-    assert central.nash_gap(pr, pr.clip(phi.plans - 0.05).reshape(2, 4)) > 1e-4
+    phi = solvers.minimise_joint(pr, solvers.default_starts(pr, None, rng), potential=True)
+    assert gaps.nash_gap(pr, phi.plans) < 1e-8
+    s_opt = solvers.minimise_joint(pr, solvers.default_starts(pr, None, rng))
+    assert gaps.nash_gap(pr, s_opt.plans) > 1e-6  # the team optimum is no equilibrium
+    assert gaps.nash_gap(pr, pr.clip(phi.plans - 0.05).reshape(2, 4)) > 1e-4
     with pytest.raises(ValueError, match="bounds"):
-        central.nash_gap(pr, phi.plans + 0.05)  # v beyond v_max
-    assert central.optimality_gap(pr, phi.plans, s_opt) > 1e-6  # ... and the equilibrium costs more
+        gaps.nash_gap(pr, phi.plans + 0.05)  # v beyond v_max
+    assert gaps.optimality_gap(pr, phi.plans, s_opt) > 1e-6  # ... and the equilibrium costs more
 
 
 # ---------------------------------------------------------------- centralised PSO
@@ -187,10 +188,10 @@ def test_central_pso_step_keeps_the_cpso_budget_and_improves_on_its_warm_start(m
     res = central.central_pso_step(pr, previous, np.random.default_rng(11), swarm)
     assert len(counted) == swarm.generations  # one batched call per generation
     assert sum(counted) == res.rollouts == pr.robots * swarm.particles * swarm.generations
-    warm_cost = central.team_cost(pr, central.shift_joint(previous))
+    warm_cost = problem.team_cost(pr, solvers.shift_joint(previous))
     assert res.history[0] <= warm_cost and res.cost < warm_cost
     assert np.all(np.diff(res.history) <= 0) and res.cost == res.history[-1]
-    assert res.cost == pytest.approx(central.team_cost(pr, res.plans), rel=1e-12)
+    assert res.cost == pytest.approx(problem.team_cost(pr, res.plans), rel=1e-12)
     assert np.all(res.plans.ravel() >= pr.lo) and np.all(res.plans.ravel() <= pr.hi)
     again = central.central_pso_step(pr, previous, np.random.default_rng(11), swarm)
     np.testing.assert_array_equal(res.plans, again.plans)  # all randomness from the generator
@@ -201,17 +202,17 @@ def test_gap_meter_gives_zero_for_the_optimum_and_positive_gaps_elsewhere():
     potential and Nash gaps at the potential's (a Nash equilibrium); S's optimum is not
     quite an equilibrium (its Nash gap ~1e-5 here)."""
     sc, pr = paper_problem(tick=12)
-    starts = central.default_starts(pr, None, np.random.default_rng(0))
-    optimum = central.minimise_joint(pr, starts).plans
-    assert central.GapMeter(sc).measure(12, pr.poses, optimum)[0] < 1e-9
-    equilibrium = central.minimise_joint(pr, starts, potential=True).plans
-    _, potential_gap, nash_gap = central.GapMeter(sc).measure(12, pr.poses, equilibrium)
+    starts = solvers.default_starts(pr, None, np.random.default_rng(0))
+    optimum = solvers.minimise_joint(pr, starts).plans
+    assert gaps.GapMeter(sc).measure(12, pr.poses, optimum)[0] < 1e-9
+    equilibrium = solvers.minimise_joint(pr, starts, potential=True).plans
+    _, potential_gap, nash_gap = gaps.GapMeter(sc).measure(12, pr.poses, equilibrium)
     assert potential_gap < 1e-9 and nash_gap < 1e-7
     optimum = equilibrium
     rng = np.random.default_rng(1)
     perturbed = pr.clip(optimum + rng.normal(0, 0.05, optimum.shape)).reshape(optimum.shape)
-    gaps = central.GapMeter(sc).measure(12, pr.poses, perturbed)
-    assert all(g > 1e-3 for g in gaps)
+    measured = gaps.GapMeter(sc).measure(12, pr.poses, perturbed)
+    assert all(g > 1e-3 for g in measured)
 
 
 @pytest.mark.parametrize("kind", central.CONTROLLERS)

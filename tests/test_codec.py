@@ -45,6 +45,8 @@ def messages() -> dict[str, object]:
 
     return {
         "state": State(2, 7, 0.7, np.array([1.5, -0.0, math.pi])),
+        "state_sensing": State(2, 7, 0.7, np.array([1.5, -0.0, math.pi]), i8(0),
+                               np.array([[1.4, 0.1, -3.0, 0.25]])),
         "best_gen0_nan_cost": Best(1, 3, 0, np.array([0.0, 0.1, -0.2]), a_plan(), math.nan, False, 11),
         "best_last": Best(0, 3, GENERATIONS, np.array([0.0, 0.1, -0.2]), a_plan(), 0.0123, True, 2**40),
         "best_negative_zero_cost": Best(2, 0, 5, np.zeros(3), np.zeros(PLAN_LEN), -0.0),
@@ -56,7 +58,7 @@ def messages() -> dict[str, object]:
                                endpoints=np.array([[0.1, 0.2], [-0.0, 5.0], [1e300, -1e-300]])),
         "telemetry_empty": Telemetry(0, 0, np.zeros(0), np.zeros(0), 0.0, 0.0),
         "metrics": Metrics(12, 1.2, 0.007, 0.016, 0.25, np.array([0.0, 1e-3, math.nan, 2.0, -0.0, 5e-5]),
-                           3e-4, math.nan, 0.0,
+                           3e-4, math.nan, 0.0, 0.05, -0.01, i8(0, -1, 2).reshape(1, 3),
                            np.array([0.01, 0.0, 0.02]), np.array([1.0, 2.0, -0.5]),
                            np.arange(9.0).reshape(3, 3), np.array([[V_MAX, 0.5], [0.0, -OMEGA_MAX], [-0.0, 1e-3]]),
                            i8(0, 1, 0)),

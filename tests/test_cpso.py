@@ -10,7 +10,7 @@ def minimise(f, dim, lo, hi, particles=60, generations=300, seed=0):
     """Plain PSO out of the swarm's own steps: initial_swarm, update_bests, move."""
     rng = np.random.default_rng(seed)
     lo, hi = np.full(dim, lo), np.full(dim, hi)
-    box = cpso.make_box(lo, hi, 0.2)
+    box = cpso.Bounds.of(lo, hi, 0.2)
     s = cpso.initial_swarm([], lo, hi, particles, rng)
     for g in range(1, generations + 1):
         cpso.update_bests(s, f(s.x))
@@ -42,13 +42,13 @@ def test_swarm_minimises_rosenbrock():
 def test_positions_stay_in_bounds_and_velocities_are_clamped():
     rng = np.random.default_rng(1)
     lo, hi = np.array([-1.0, -3.0]), np.array([1.0, 3.0])
-    box = cpso.make_box(lo, hi, 0.2)
+    box = cpso.Bounds.of(lo, hi, 0.2)
     s = cpso.initial_swarm([], lo, hi, 50, rng)
     for g in range(20):
         cpso.update_bests(s, -np.abs(s.x).sum(axis=0))  # pushes every particle to the corners
         cpso.move(s, 0.9, 2.0, 2.0, box, rng.random((2,) + s.x.shape))
         assert (s.x >= lo[:, None]).all() and (s.x <= hi[:, None]).all()
-        assert (np.abs(s.v) <= box[2][:, None] + 1e-12).all()
+        assert (np.abs(s.v) <= box.vmax[:, None] + 1e-12).all()
 
 
 def test_initial_swarm_holds_the_seeds_first_and_draws_the_same_rest():

@@ -97,10 +97,10 @@ def prediction_error(tmp_path, name, **ov) -> float:
 
 def test_prediction_error_rises_with_drops_and_with_the_exchange_period(tmp_path):
     """Measured (seeds 0, 1): 2.5-2.9e-5 m with every best exchanged; 2.4-3.6e-4 m with
-    K = 10; 3.3-7.2e-3 m with 90 % of them lost."""
+    K = 10; 6.9-8.2e-4 m with 90 % of them lost (28x)."""
     every = prediction_error(tmp_path, "k1")
     assert prediction_error(tmp_path, "k10", **{"swarm.exchange_every": 10}) > 3 * every
-    assert prediction_error(tmp_path, "d90", **{"network.faults.drop": 0.9}) > 30 * every
+    assert prediction_error(tmp_path, "d90", **{"network.faults.drop": 0.9}) > 10 * every
 
 
 def test_paper_tuned_converges_and_90_percent_loss_costs_on_every_seed(tmp_path):

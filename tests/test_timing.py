@@ -12,7 +12,7 @@ from agents.agent import Agent, run_steps
 from broker_free_sim import scenario
 from broker_free_sim.faults import FaultModel, LinkParams, parse_faults
 from broker_free_sim.inbox import Inbox
-from broker_free_sim.messages import Best
+from broker_free_sim.messages import Best, State
 from broker_free_sim.timing import Link, Timing, to_ns
 
 MS = 1_000_000  # ns
@@ -125,7 +125,7 @@ def test_a_budget_stops_the_swarm_after_the_generations_that_fit():
     sc = scenario.load(None, {"duration": 0.2, "swarm.particles": 10, "network.generation_time": 0.004})
     agent = Agent(sc, 0)
     sent = []
-    control = run_steps({0: agent.control_step(0, sc.initial_poses[0])},
+    control = run_steps({0: agent.control_step(State(0, 0, 0.0, sc.initial_poses[0]))},
                         lambda bests: (sent.append(bests[0]), {0: []})[1])
     assert [b.generation for b in sent] == list(range(26)) and sent[-1].final  # floor(100 ms / 4 ms) = 25
     assert agent.report(0)["iterations"] == 25 and control[0].tick == 0
@@ -146,7 +146,7 @@ def test_rounds_run_in_time_order_with_robots_of_different_speeds():
     def exchange(bests):
         order.append(sorted((b.robot, b.generation) for b in bests.values()))
         return {j: [] for j in bests}
-    run_steps({j: a.control_step(0, sc.initial_poses[j]) for j, a in enumerate(agents)}, exchange,
+    run_steps({j: a.control_step(State(j, 0, 0.0, sc.initial_poses[j])) for j, a in enumerate(agents)}, exchange,
               lambda b: t.round_time(b.robot, b.tick, b.generation))
     assert order == [[(0, 0), (1, 0), (2, 0)], [(0, 1), (2, 1)], [(0, 2), (1, 1), (2, 2)], [(0, 3), (2, 3)],
                      [(0, 4), (1, 2), (2, 4)], [(1, 3)], [(1, 4)]]

@@ -36,7 +36,8 @@ def record(sc, k: int, poses, e_t: float = 0.0, e_f: float = 0.0) -> Metrics:
     """A plant record of tick k with the given poses (inputs zero, no fallback)."""
     m = sc.robots
     links = sum(len(nb) for nb in sc.neighbours)
-    return Metrics(k, k * sc.dt, e_t, e_f, 0.0, np.zeros(links), np.nan, np.nan, np.nan, np.zeros(m), np.zeros(3),
+    return Metrics(k, k * sc.dt, e_t, e_f, 0.0, np.zeros(links), np.nan, np.nan, np.nan, np.nan, np.nan,
+                   np.zeros((0, 3), np.int64), np.zeros(m), np.zeros(3),
                    np.asarray(poses, float), np.zeros((m, 2)), np.zeros(m, np.int64))
 
 
