@@ -29,7 +29,9 @@ of a run, in m, m, cost units, m), missed (the share of exchange rounds that wen
 without a newer particle from a neighbour, over every link), step_ms (median control-step time), rounds (best
 messages a robot sends per control step: G/K + 1 with K = exchange-every), kbit_s (the
 mean load offered to a link, over the links), generations (run per agent and tick: fewer
-than G where the compute budget stopped the swarm).
+than G where the compute budget stopped the swarm); with bodies or obstacles, the run's
+smallest separation and clearance, its collisions and its time below the safety distance
+(below_s). sweep.md and sweep.png show the figures some run has.
 
 Exit status: 0 every run succeeded, 1 some run failed (its row marked failed, the sweep
 goes on), 2 bad flag, grid value or scenario (named), 130 interrupted.
@@ -63,10 +65,11 @@ from runtime import cli  # noqa: E402
 PROG = "sweep.py"
 RUNTIMES = ("inprocess", "distributed")
 FIGURES = ("e_T", "e_F", "closed_loop_cost", "prediction_error", "missed", "step_ms", "rounds", "kbit_s",
-           "generations")
+           "generations", "min_separation", "min_clearance", "collisions", "below_s")
 UNITS = {"e_T": "m", "e_F": "m", "closed_loop_cost": "", "prediction_error": "m", "missed": "", "step_ms": "ms",
-         "rounds": "", "kbit_s": "kbit/s", "generations": ""}
-AXES = {f.name: f for f in cli.FLAGS if f.type in (int, float) and f.field != "seed"}
+         "rounds": "", "kbit_s": "kbit/s", "generations": "", "min_separation": "m", "min_clearance": "m",
+         "collisions": "", "below_s": "s"}
+AXES = {f.name: f for f in cli.FLAGS if f.type in (int, float) and f.const is None and f.field != "seed"}
 FIGSIZE, DPI = (16.0, 12.0), 100  # -> 1600 x 1200 pixels
 
 
@@ -197,7 +200,17 @@ def figures(summary: dict) -> dict:
             "rounds": summary["messages"]["sent"] / (ticks * robots) if ticks else None,
             "kbit_s": _mean([link["kbit_s"] for link in summary["messages"]["links"].values()]),
             "missed": missed_share(summary),
-            "generations": (summary.get("generations") or {}).get("mean")}
+            "generations": (summary.get("generations") or {}).get("mean"),
+            **safety_figures(summary.get("safety"))}
+
+
+def safety_figures(safety: dict | None) -> dict:
+    """The run's smallest separation and clearance, its collisions, its time below the
+    safety distance (none without bodies or obstacles)."""
+    if safety is None:
+        return {}
+    return {"min_separation": safety["min_separation"], "min_clearance": safety["min_clearance"],
+            "collisions": safety["collisions"], "below_s": safety["time_below_s"]}
 
 
 def missed_share(summary: dict) -> float | None:
@@ -274,30 +287,44 @@ def _pm(mean, ci) -> str:
     return f"{mean:.3g}" + ("" if ci is None else f" ± {ci:.2g}")
 
 
+def shown(cells) -> list[str]:
+    """The figures some cell has a value of (sweep.md and sweep.png leave the rest out: the
+    safety figures of a run without bodies, the generations of a central controller)."""
+    return [n for n in FIGURES if any(not math.isnan(c[n][0]) for c in cells)]
+
+
 def write_markdown(path: Path, axes, cells, about: str) -> None:
-    heads = [f"{n} [{UNITS[n]}]" if UNITS[n] else n for n in FIGURES]
+    names = shown(cells)
+    heads = [f"{n} [{UNITS[n]}]" if UNITS[n] else n for n in names]
     lines = [f"# Sweep: {about}", "",
              "Mean ± half-width of the 95 % confidence interval over the seeds (Student's t); failed runs left out. "
-             "e_T, e_F, closed_loop_cost, prediction_error: means over the second half of each run; step_ms: "
-             "median control-step time; rounds: best messages per robot and control step.", "",
+             "e_T, e_F, closed_loop_cost, prediction_error: means over the second half of each run; missed: the share "
+             "of exchange rounds without a newer particle from a neighbour; step_ms: median control-step time; rounds: "
+             "best messages per robot and control step; kbit_s: the mean load offered to a link; generations: per "
+             "agent and tick" + ("; min_separation, min_clearance: the smallest of the run; collisions: per run; "
+                                 "below_s: time below the safety distance" if "collisions" in names else "") + ".", "",
              "| " + " | ".join([a.flag.name for a in axes] + ["runs ok"] + heads) + " |",
-             "|" + "---:|" * (len(axes) + 1 + len(FIGURES))]
+             "|" + "---:|" * (len(axes) + 1 + len(names))]
     for c in cells:
         lines.append("| " + " | ".join([format_value(v) for v in c["cell"]] + [f"{c['ok']}/{c['runs']}"]
-                                       + [_pm(*c[n]) for n in FIGURES]) + " |")
+                                       + [_pm(*c[n]) for n in names]) + " |")
     path.write_text("\n".join(lines) + "\n")
 
 
 def write_plot(path: Path, axes, cells, about: str) -> None:
     from matplotlib.figure import Figure  # the Agg canvas, no pyplot state
 
-    fig = Figure(figsize=FIGSIZE, dpi=DPI)
-    panels = fig.subplots(3, 3).ravel()
+    names = shown(cells)
+    rows = max(1, math.ceil(len(names) / 3))
+    fig = Figure(figsize=(FIGSIZE[0], FIGSIZE[1] * rows / 3), dpi=DPI)
+    panels = np.atleast_1d(fig.subplots(rows, 3)).ravel()
+    for ax in panels[len(names):]:
+        ax.set_visible(False)
     first, rest = axes[0], axes[1:]
     groups = dict.fromkeys(c["cell"][1:] for c in cells)
     x_of = (lambda v: v[0]) if first.flag.nargs else (lambda v: v)
     xs = [x_of(v) for v in first.values]
-    for ax, name in zip(panels, FIGURES):
+    for ax, name in zip(panels, names):
         for group in groups:
             pts = [(x_of(c["cell"][0]), *c[name]) for c in cells if c["cell"][1:] == group]
             x, y, err = (np.array([np.nan if v is None else v for v in col], float) for col in zip(*pts))
@@ -308,7 +335,7 @@ def write_plot(path: Path, axes, cells, about: str) -> None:
         if min(xs) > 0 and max(xs) / min(xs) >= 10:
             ax.set_xscale("log")
         finite = [c[name][0] for c in cells if c[name][0] > 0]
-        if name not in ("rounds", "generations", "missed") and finite and max(finite) / min(finite) >= 10:
+        if name in ("e_T", "e_F", "closed_loop_cost", "prediction_error", "kbit_s") and finite and max(finite) / min(finite) >= 10:
             ax.set_yscale("log")
         ax.grid(True, alpha=0.3)
     if rest:

@@ -30,6 +30,7 @@ class Flag:
     repeat: bool = False  # may be given again; the values replace the scenario's list
     scale: float = 1.0  # flag units -> scenario units (ms -> s)
     group: str = "scenario overrides"
+    const: object = None  # a switch: the flag alone sets the field to this value
 
     @property
     def dest(self) -> str:
@@ -43,6 +44,7 @@ class Flag:
 
 
 FAULTS = "communication faults (robot-to-robot links; seeded, reproducible)"
+SAFETY = "safety (bodies, obstacles, keeping clear)"
 FAILURES = "agent failures and real time (distributed runtime)"
 FLAGS = (
     Flag("duration", "duration", "simulated seconds", metavar="S"),
@@ -79,6 +81,13 @@ FLAGS = (
     Flag("control-timeout", "network.control_timeout",
          "the plant's longest wait for a robot's control before it applies the fallback, s (default 5)",
          metavar="S"),
+    Flag("radius", "robots.radius", "the robots' body radius, m (default 0: points); the safety distance "
+         "defaults to 2.5 radii", metavar="M", group=SAFETY),
+    Flag("no-avoidance", "safety.avoid", "leave the keep-clear terms out of the cost (the metrics stay): the "
+         "control experiment", group=SAFETY, const=False),
+    Flag("sense-radius", "safety.sense_radius", "robots within this distance of a robot are sensed and kept clear "
+         "of at constant velocity, m (default 0: only the graph neighbours, through their plans)", metavar="M",
+         group=SAFETY),
     Flag("delay", "network.faults.delay", "fixed delay of every robot-to-robot link, ms", metavar="MS",
          scale=1e-3, group=FAULTS),
     Flag("jitter", "network.faults.jitter", "jitter added to the delay, ms", metavar="MS", scale=1e-3,
@@ -114,6 +123,9 @@ def add_scenario_flags(parser: argparse.ArgumentParser, flags=FLAGS) -> None:
     for f in flags:
         if f.group not in groups:
             groups[f.group] = parser.add_argument_group(f.group)
+        if f.const is not None:
+            groups[f.group].add_argument(f"--{f.name}", dest=f.dest, help=f.help, action="store_const", const=f.const)
+            continue
         kw = {"dest": f.dest, "type": f.type, "help": f.help}
         if f.choices:
             kw["choices"] = f.choices

@@ -40,7 +40,8 @@ def test_every_flag_sets_a_field_the_scenario_knows():
             "formation": "line", "graph": "ring", "mode": "async", "exchange-timeout": "2", "control-timeout": "3",
             "delay": "1", "jitter": "1", "jitter-distribution": "normal", "drop": "0.2", "burst": ["0.1", "0.5"],
             "partition": "0|1@0-1", "kill": "1@2", "restart": "1@3", "speed": "2", "budget": "50",
-            "generation-time": "2", "bandwidth": "250", "queue": "4", "neighbour-seeds": "current"}
+            "generation-time": "2", "bandwidth": "250", "queue": "4", "neighbour-seeds": "current",
+            "radius": "0.1", "no-avoidance": [], "sense-radius": "1.5"}
     assert set(good) == {f.name for f in cli.FLAGS}
     argv = [x for name, v in good.items() for x in [f"--{name}", *([v] if isinstance(v, str) else v)]]
     sc = scenario.load(None, cli.overrides(parse(*argv)))
@@ -50,6 +51,7 @@ def test_every_flag_sets_a_field_the_scenario_knows():
     assert (sc.formation_name, sc.graph_name, net.mode, net.exchange_timeout, net.control_timeout) == (
         "line", "ring", "async", 2.0, 3.0)
     assert sc.swarm.neighbour_seeds == "current"
+    assert (sc.safety.radius, sc.safety.avoid, sc.safety.sense_radius, sc.safety.min_separation) == (0.1, False, 1.5, 0.25)
     assert net.faults.default == LinkParams(0.001, 0.001, "normal", 0.2, (0.1, 0.5), 250.0, 4)
     assert (net.kill, net.restart, net.speed, net.compute_budget, net.generation_time) == (
         ((1, 2.0),), ((1, 3.0),), 2.0, 0.05, 0.002)

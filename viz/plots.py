@@ -84,10 +84,34 @@ def make_plots_or_warn(run_dir: Path) -> None:
         print(f"launch.py: warning: could not draw the plots: {e}", file=sys.stderr)
 
 
+def capsule_outline(obstacle, points: int = 24) -> np.ndarray:
+    """The outline (n, 2) of an obstacle (ax, ay, bx, by, radius): the points within its
+    radius of the segment, a disc when a = b; the segment itself when the radius is 0."""
+    a, b, r = np.asarray(obstacle[0:2], float), np.asarray(obstacle[2:4], float), float(obstacle[4])
+    if r == 0:
+        return np.array([a, b])
+    e = b - a
+    base = np.arctan2(e[1], e[0]) if np.any(e) else 0.0
+    half = np.linspace(-np.pi / 2, np.pi / 2, points)
+    around_b = b + r * np.column_stack([np.cos(base + half), np.sin(base + half)])
+    around_a = a + r * np.column_stack([np.cos(base + np.pi + half), np.sin(base + np.pi + half)])
+    return np.vstack([around_b, around_a, around_b[:1]])
+
+
 def trajectories_figure(sc, cols) -> Figure:
-    """Fig. 2: reference, paths, formation snapshots every SNAPSHOT_EVERY s, centre dots."""
+    """Fig. 2: reference, paths, formation snapshots every SNAPSHOT_EVERY s, centre dots;
+    the obstacles, and the robots' bodies at the snapshots when they have a radius."""
+    from matplotlib.patches import Circle, Polygon
+
     fig = Figure(figsize=FIGSIZE, dpi=DPI)
     ax = fig.add_subplot()
+    for n, obstacle in enumerate(sc.safety.obstacles):
+        outline = capsule_outline(obstacle)
+        if obstacle[4] > 0:
+            ax.add_patch(Polygon(outline, closed=True, fc="0.75", ec="0.35", lw=0.8,
+                                 label="obstacles" if n == 0 else None))
+        else:
+            ax.plot(outline[:, 0], outline[:, 1], "-", color="0.35", lw=2.0, label="obstacles" if n == 0 else None)
     t = cols["t"]
     m = sc.robots
     t_end = float(t[-1]) if len(t) else sc.duration
@@ -103,6 +127,9 @@ def trajectories_figure(sc, cols) -> Figure:
             c, mk = COLORS[j % len(COLORS)], MARKERS[j % len(MARKERS)]
             ax.plot(xy[:, j, 0], xy[:, j, 1], "-", color=c, lw=1.0)
             ax.plot(xy[snap, j, 0], xy[snap, j, 1], mk, color=c, ms=7, mfc="none", label=f"robot {j}")
+            if sc.safety.radius > 0:
+                for k in snap:
+                    ax.add_patch(Circle(xy[k, j], sc.safety.radius, fc="none", ec=c, lw=0.6, alpha=0.7))
         centre = xy[snap].mean(axis=1)
         ax.plot(centre[:, 0], centre[:, 1], "o", color="k", ms=3, label="formation centre")
     ax.set_aspect("equal", adjustable="datalim")

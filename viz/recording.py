@@ -46,8 +46,8 @@ COUNTERS = ("dropped", "overflow", "missed")  # anomalies, summed per link over 
 assert set(COUNTERS) <= set(LINK_COUNTS)
 # Rerun's 2D view draws y downwards (rerun #1387): a static mirror on each subtree of the two
 # views shows the plane the usual way up. Data stay in metres; bounds are in the mirrored frame.
-WORLD_TREES = ("reference", "robots", "formation", "plans", "swarm")
-FRAME_TREES = ("slots", "robots", "polygon", "plans", "swarm", "reference")
+WORLD_TREES = ("reference", "robots", "formation", "plans", "swarm", "obstacles")
+FRAME_TREES = ("slots", "robots", "polygon", "plans", "swarm", "reference", "obstacles")
 Y_UP = rr.Transform3D(scale=[1.0, -1.0, 1.0])
 # Descriptors and batch types for building columns directly: 3-4x cheaper than `Archetype.columns()`.
 SCALARS = rr.Scalars.descriptor_scalars()
@@ -128,7 +128,9 @@ def blueprint(scenario: Scenario, error_range, counters: list[str]) -> rrb.Bluep
     log = rrb.TextLogView(name="log", origin="log")
     errors = series("errors [m]", ["metrics/e_T", "metrics/e_F"],
                     **({"axis_y": rrb.ScalarAxis(range=error_range, zoom_lock=False)} if error_range else {}))
-    team = [errors, series("slot errors [m]", "metrics/slot_error/**"),
+    team = [errors, *([series("safety [m]", ["metrics/min_separation", "metrics/safety_distance",
+                                              "metrics/min_clearance"])] if scenario.safety.measured else []),
+            series("slot errors [m]", "metrics/slot_error/**"),
             series("log10 closed-loop cost", ["metrics/log10_closed_loop_cost"]),
             series("prediction error [m]", ["metrics/prediction_error"])]
     if scenario.gap_every:
@@ -365,10 +367,39 @@ class Recorder:
                 rows[f"metrics/gaps/{name}"].append((k, _log10(100.0 * gap)))
         if mt.t >= 1.0:
             self.errors_after_1s = max(self.errors_after_1s, mt.e_T, mt.e_F)
+        if self.scenario.safety.measured:
+            self._on_safety(k, mt, ref)
         self._see(k)
         if k + 1 >= self.next_flush:  # the metrics close a tick: ticks < k + 1 are complete
             self.flush()
             self.next_flush = k + 1 + self.flush_ticks
+
+    def _on_safety(self, k: int, mt: Metrics, ref: np.ndarray) -> None:
+        """The safety series, each collision as a warning, the obstacles in the formation's frame."""
+        rows = self.scalar_rows
+        rows["metrics/safety_distance"].append((k, self.scenario.safety.min_separation))
+        for name in ("min_separation", "min_clearance"):
+            rows[f"metrics/{name}"].append((k, getattr(mt, name)))
+        for a, b, obstacle in np.asarray(mt.collisions).tolist():
+            self.warn(f"collision at tick {k}: robots {a} and {b}" if b >= 0 else
+                      f"collision at tick {k}: robot {a} and obstacle {obstacle}", tick=k)
+        obstacles = self.scenario.safety.obstacles
+        if len(obstacles):
+            self._set_time(k)
+            self._log_obstacles("frame/obstacles", obstacles, ref)
+
+    def _log_obstacles(self, path: str, obstacles: np.ndarray, origin, static: bool = False) -> None:
+        """Segments as strips of their radius (a thin line for a wall of radius 0), circles as
+        discs, all relative to `origin`."""
+        a, b, r = obstacles[:, 0:2] - origin, obstacles[:, 2:4] - origin, obstacles[:, 4]
+        circle = np.all(a == b, axis=1)
+        grey = [[120, 120, 120]]
+        if circle.any():
+            self.rec.log(f"{path}/circles", rr.Points2D(a[circle], radii=r[circle], colors=grey), static=static)
+        if (~circle).any():
+            radii = [x if x > 0 else rr.Radius.ui_points(2.0) for x in r[~circle]]
+            self.rec.log(f"{path}/segments", rr.LineStrips2D(np.stack([a[~circle], b[~circle]], axis=1),
+                                                             radii=radii, colors=grey), static=static)
 
     # -- sending ------------------------------------------------------------------
     def _log_static(self) -> None:
@@ -394,13 +425,16 @@ class Recorder:
             rec.log(path, rr.LineStrips2D.from_fields(colors=[[40, 40, 40]], radii=rr.Radius.ui_points(1.5)), static=True)
         rec.log("world/formation/desired", rr.LineStrips2D.from_fields(colors=[[160, 160, 160]],
                                                                        radii=rr.Radius.ui_points(1.0)), static=True)
+        if len(sc.safety.obstacles):
+            self._log_obstacles("world/obstacles", sc.safety.obstacles, np.zeros(2), static=True)
+        body = sc.safety.radius  # robots drawn as bodies of their radius, else as dots
         for j in range(m):
             c = [colors[j]]
-            rec.log(f"world/robots/{j}", rr.Points2D.from_fields(colors=c, radii=rr.Radius.ui_points(4.0)),
+            rec.log(f"world/robots/{j}", rr.Points2D.from_fields(colors=c, radii=body or rr.Radius.ui_points(4.0)),
                     rr.Arrows2D.from_fields(colors=c, radii=rr.Radius.ui_points(1.5)),
                     rr.LineStrips2D.from_fields(colors=c, radii=rr.Radius.ui_points(1.0)), static=True)
             rec.log(f"frame/robots/{j}", rr.Points2D.from_fields(colors=c, labels=[f"robot {j}"],
-                                                                 radii=rr.Radius.ui_points(6.0)),
+                                                                 radii=body or rr.Radius.ui_points(6.0)),
                     rr.Arrows2D.from_fields(colors=c, radii=rr.Radius.ui_points(2.0)),
                     rr.LineStrips2D.from_fields(colors=[lighter(colors[j], 0.4)], radii=rr.Radius.ui_points(1.0)),
                     static=True)
@@ -430,7 +464,10 @@ class Recorder:
                                   ("metrics/prediction_error", [148, 103, 189], "prediction error"),
                                   ("metrics/gaps/optimality", [31, 119, 180], "optimality gap"),
                                   ("metrics/gaps/potential", [44, 160, 44], "potential gap"),
-                                  ("metrics/gaps/nash", [214, 39, 40], "Nash gap")):
+                                  ("metrics/gaps/nash", [214, 39, 40], "Nash gap"),
+                                  ("metrics/min_separation", [31, 119, 180], "smallest separation"),
+                                  ("metrics/safety_distance", [120, 120, 120], "safety distance"),
+                                  ("metrics/min_clearance", [44, 160, 44], "smallest clearance")):
             rec.log(path, rr.SeriesLines(colors=[color], names=name, widths=1.5), static=True)
 
     def _index(self, ticks) -> list[rr.TimeColumn]:
