@@ -79,7 +79,7 @@ def main(argv=None) -> int:
         return run_one_role(parser, args, sc, out, record)
     if args.inprocess:
         return run_inprocess(parser, sc, out, args.quiet, record)
-    if sc.controller != "cpso":
+    if not sc.distributed:
         parser.error(f"controller {sc.controller} is one solver for the whole team, not one process per robot: "
                      "run it with --inprocess")
     from runtime.launcher import run_distributed
@@ -110,9 +110,9 @@ def run_inprocess(parser, sc, out: Path, quiet: bool, record) -> int:
     if sc.network.mode != "sync":
         parser.error(f"{sc.network.mode} mode runs on the wall clock: drop --inprocess (in-process runs are in "
                      "simulated time, sync mode)")
-    if sc.controller != "cpso" and (sc.network.kill or sc.network.restart or not sc.network.faults.is_null):
+    if not sc.distributed and (sc.network.kill or sc.network.restart or not sc.network.faults.is_null):
         parser.error(f"controller {sc.controller}: one solver for the whole team has no links and no agents to "
-                     "fail; faults, --kill and --restart need --controller cpso")
+                     "fail; faults, --kill and --restart need a distributed controller (cpso, dmpc, ...)")
     try:
         with shutdown_on_signals():  # Ctrl-C and SIGTERM: stop after writing the completed ticks
             run_inprocess(sc, out, quiet=quiet, record=record)

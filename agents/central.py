@@ -17,6 +17,7 @@ import numpy as np
 from agents import cpso
 from agents.problem import JointProblem, as_plans, joint_swarm_costs, robot_costs_and_states
 from agents.solvers import default_starts, minimise_joint, shift_joint
+from broker_free_sim.messages import Control, Telemetry
 
 CONTROLLERS = ("central-pso", "central-opt")
 
@@ -96,6 +97,18 @@ class CentralController:
         self.previous = plans
         report["compute_s"] = time.perf_counter() - t0
         return plans, report
+
+    def team_step(self, tick: int, poses, speeds=None) -> list:
+        """The step's messages: a Control per robot (its part of the joint plan) and the
+        solver's Telemetry, as each robot's agent would send them."""
+        plans, report = self.control_step(tick, poses, speeds)
+        problem = JointProblem.from_scenario(self.scenario, tick, poses, speeds)
+        out = []
+        for j, (v, omega, plan, cost, predictions) in enumerate(controls(problem, plans)):
+            out.append(Control(j, tick, v, omega, plan, cost, predictions))
+            out.append(Telemetry(j, tick, report["best_cost"], np.full(len(report["best_cost"]), np.nan),
+                                 report["compute_s"], iterations=report["iterations"], grad_norm=report["grad_norm"]))
+        return out
 
 
 def controls(problem: JointProblem, plans) -> list[tuple[float, float, np.ndarray, float, np.ndarray]]:

@@ -30,7 +30,7 @@ from numba import njit
 
 from agents import cpso
 from broker_free_sim import cost
-from broker_free_sim.cost import hinge2, segment_offset
+from broker_free_sim.cost import hinge2, hinge2_grad, segment_offset
 from broker_free_sim.model import advance, wrap_angle
 from broker_free_sim.safety import Safety, sensing_tracks
 
@@ -40,7 +40,7 @@ class JointProblem:
     """One control step of the whole team: poses, reference over the horizon, weights, bounds,
     and what the robots keep clear of.
 
-    ref[k] is the reference pose at t + k dT, k = 0..N-1 (as agents/agent.py builds it);
+    ref[k] is the reference pose at t + k dT, k = 0..N-1 (as agents/controller.py builds it);
     neighbours[j] are the robots in N_j of eq. 8. tracks (T, N, 2): the constant-velocity
     positions of sensed robots that are no neighbour of track_owner (T,).
     """
@@ -94,7 +94,7 @@ class JointProblem:
     @classmethod
     def from_scenario(cls, scenario, tick: int, poses, speeds=None) -> "JointProblem":
         """The problem of control step `tick` from the robots' poses (and speeds, for the
-        robots they sense), exactly as agents/agent.py builds it."""
+        robots they sense), exactly as agents/controller.py builds it."""
         mpc = scenario.mpc
         ref = scenario.reference.poses(tick * scenario.dt + np.arange(mpc.horizon) * mpc.prediction_dt)
         tracks, owner = sensing_tracks(poses, speeds, scenario.neighbours, scenario.safety, mpc.horizon,
@@ -183,17 +183,6 @@ def _error_cost(err, own_w, pairs, wp, wq, out, grad):
                         grad[b, k, c, p] -= 2.0 * wc * dlt
 
 
-@njit(cache=True, inline="always")
-def _hinge_grad(dx, dy, reach, w):
-    """d/d(dx, dy) of w max(0, reach - |(dx, dy)|)^2 (zero where the hinge is off or |.| = 0)."""
-    d = math.sqrt(dx * dx + dy * dy)
-    h = reach - d
-    if h <= 0.0 or d == 0.0:
-        return 0.0, 0.0
-    f = -2.0 * w * h / d
-    return f * dx, f * dy
-
-
 @njit(cache=True)
 def _keep_clear_cost(pos, own_w, pairs, tracks, track_owner, obstacles, keep, out, grad):
     """out[p] += the keep-clear hinges of each joint plan p of pos (M, N, 2, P), the predicted
@@ -213,7 +202,7 @@ def _keep_clear_cost(pos, own_w, pairs, tracks, track_owner, obstacles, keep, ou
                     dx, dy = pos[a, k, 0, p] - pos[b, k, 0, p], pos[a, k, 1, p] - pos[b, k, 1, p]
                     out[p] += w_sep * hinge2(dx, dy, reach)
                     if with_grad:
-                        gx, gy = _hinge_grad(dx, dy, reach, w_sep)
+                        gx, gy = hinge2_grad(dx, dy, reach, w_sep)
                         grad[a, k, 0, p] += gx
                         grad[a, k, 1, p] += gy
                         grad[b, k, 0, p] -= gx
@@ -228,7 +217,7 @@ def _keep_clear_cost(pos, own_w, pairs, tracks, track_owner, obstacles, keep, ou
                     dx, dy = pos[j, k, 0, p] - tracks[t, k, 0], pos[j, k, 1, p] - tracks[t, k, 1]
                     out[p] += w * hinge2(dx, dy, reach)
                     if with_grad:
-                        gx, gy = _hinge_grad(dx, dy, reach, w)
+                        gx, gy = hinge2_grad(dx, dy, reach, w)
                         grad[j, k, 0, p] += gx
                         grad[j, k, 1, p] += gy
     if w_clr > 0.0:
@@ -243,7 +232,7 @@ def _keep_clear_cost(pos, own_w, pairs, tracks, track_owner, obstacles, keep, ou
                         dx, dy = segment_offset(pos[j, k, 0, p], pos[j, k, 1, p], obstacle)
                         out[p] += w * hinge2(dx, dy, obstacle[5])
                         if with_grad:
-                            gx, gy = _hinge_grad(dx, dy, obstacle[5], w)
+                            gx, gy = hinge2_grad(dx, dy, obstacle[5], w)
                             grad[j, k, 0, p] += gx
                             grad[j, k, 1, p] += gy
 

@@ -1,6 +1,8 @@
-"""Exact solvers of the joint problem (agents/problem.py): L-BFGS-B (scipy) on the analytic
-gradient, for the whole team (`minimise_joint`) or one robot with the others fixed
-(`best_response`), and the starts they are run from."""
+"""Exact solvers: L-BFGS-B (scipy) on the analytic gradient, for the whole team's joint
+problem (agents/problem.py, `minimise_joint`) or for one robot's own problem with
+everything else fixed (`RobotProblem`, `best_response`): the best response that the gap
+meter measures with and that dmpc (agents/dmpc.py) iterates. And the starts they are
+run from."""
 
 from __future__ import annotations
 
@@ -9,9 +11,9 @@ from typing import Sequence
 
 import numpy as np
 
-from agents.problem import JointProblem, _cost_grad, _pairs, as_plans, cost_and_grad, projected_gradient_norm, \
-    team_cost_and_grad
-from broker_free_sim.model import shift_plan
+from agents.problem import JointProblem, _cost_grad, as_plans, projected_gradient_norm, team_cost_and_grad
+from broker_free_sim.cost import Coupling, coupling, plan_cost_grad
+from broker_free_sim.model import rollout, shift_plan
 
 FTOL, GTOL = 1e-11, 1e-8  # L-BFGS-B's stops; 100x tighter moved a 2e-4 gap in its 5th digit only
 GAP_FTOL, GAP_GTOL = 1e-10, 1e-7  # for the online gaps: within 0.3 % of the tightest stops' gaps, twice as fast
@@ -89,35 +91,70 @@ def default_starts(problem: JointProblem, previous, rng: np.random.Generator, n_
     return starts
 
 
-def best_response(problem: JointProblem, j: int, plans, start=None, maxiter: int = 500,
-                  ftol: float = FTOL, gtol: float = GTOL) -> tuple[np.ndarray, float]:
-    """Robot j's best response: min over u_j of J_j (eq. 8) with the other plans fixed.
+@dataclass(frozen=True, eq=False)
+class RobotProblem:
+    """Robot j's own MPC problem, its neighbours' plans and the robots it keeps clear of
+    fixed: min over u_j in [lo, hi] of J_j (broker_free_sim/cost.py plan_cost_grad)."""
 
-    Multi-start L-BFGS-B (the given plan, and `start`, standstill if None); the result is
-    never worse than the given plan. Returns (plan_j (D,), J_j at it).
-    """
-    pr = problem
-    work = as_plans(pr, plans).copy()
-    d = pr.plan_size
-    own_w = np.zeros(pr.robots)
-    own_w[j] = 1.0
-    pairs = _pairs([(j, i) for i in pr.neighbours[j]])
-    mask = np.zeros(pr.robots, np.bool_)
-    mask[j] = True
-    lo, hi = pr.lo[j * d:(j + 1) * d], pr.hi[j * d:(j + 1) * d]
+    pose: np.ndarray  # (3,)
+    ref: np.ndarray  # (N, 3)
+    offset: np.ndarray  # (2,) its slot
+    terms: Coupling  # the neighbours' part of eq. 8
+    others: np.ndarray  # (n, N, 2) positions to keep clear of
+    obstacles: np.ndarray  # safety.Safety.kernel_obstacles()
+    keep: np.ndarray  # safety.Safety.kernel_weights()
+    dt: float
+    lo: np.ndarray  # (D,)
+    hi: np.ndarray
 
-    def fun(u):
-        work[j] = u
-        f, grad = cost_and_grad(pr, work, mask=mask, own_w=own_w, pairs=pairs)
-        return f, grad[j].copy()
+    @classmethod
+    def of_team(cls, problem: JointProblem, j: int, plans) -> "RobotProblem":
+        """Robot j's problem within the joint one, the others following `plans` (M, D)."""
+        pr = problem
+        plans = as_plans(pr, plans)
+        nb = list(pr.neighbours[j])
+        nb_states = np.array([rollout(pr.poses[i], plans[i], pr.dt) for i in nb]).reshape(len(nb), pr.horizon, 3)
+        terms = coupling(pr.ref, pr.P, pr.Q, nb_states, pr.offsets[nb].reshape(-1, 2), np.ones(len(nb), np.bool_))
+        others = np.concatenate([nb_states[:, :, :2], pr.tracks[pr.track_owner == j]]) if pr.keep[0] > 0 \
+            else np.zeros((0, pr.horizon, 2))
+        d = pr.plan_size
+        return cls(pr.poses[j], pr.ref, pr.offsets[j], terms, np.ascontiguousarray(others), pr.obstacles, pr.keep,
+                   pr.dt, pr.lo[j * d:(j + 1) * d], pr.hi[j * d:(j + 1) * d])
 
-    given = np.clip(work[j], lo, hi)
-    best_u, best_f = given, fun(given)[0]
-    starts = [given, np.zeros(d) if start is None else np.clip(np.asarray(start, float), lo, hi)]
+    def cost_and_grad(self, u) -> tuple[float, np.ndarray]:
+        grad = np.empty(len(u))
+        f = plan_cost_grad(self.pose, np.ascontiguousarray(u, float), self.dt, self.ref, self.offset, self.terms,
+                           self.others, self.obstacles, self.keep, grad)
+        return f, grad
+
+    def cost(self, u) -> float:
+        return self.cost_and_grad(u)[0]
+
+
+def solve_robot(problem: RobotProblem, starts, maxiter: int = 500, ftol: float = FTOL,
+                gtol: float = GTOL) -> tuple[np.ndarray, float, int]:
+    """Robot j's best response: L-BFGS-B from each start (clipped), the best kept, never
+    worse than the first start. Returns (plan (D,), J_j at it, iterations over all starts)."""
+    lo, hi = problem.lo, problem.hi
+    best_u = np.clip(np.asarray(starts[0], float), lo, hi)
+    best_f, iterations = problem.cost(best_u), 0
     for s in starts:
-        res = _lbfgsb(fun, s, lo, hi, maxiter, ftol, gtol)
+        res = _lbfgsb(problem.cost_and_grad, np.clip(np.asarray(s, float), lo, hi), lo, hi, maxiter, ftol, gtol)
+        iterations += int(res.nit)
         u = np.clip(res.x, lo, hi)
-        f = fun(u)[0]
+        f = problem.cost(u)
         if f < best_f:
             best_u, best_f = u, f
-    return best_u.copy(), float(best_f)
+    return best_u.copy(), float(best_f), iterations
+
+
+def best_response(problem: JointProblem, j: int, plans, start=None, maxiter: int = 500,
+                  ftol: float = FTOL, gtol: float = GTOL) -> tuple[np.ndarray, float]:
+    """Robot j's best response within the team: min over u_j of J_j (eq. 8) with the other
+    plans fixed, from the given plan and `start` (standstill if None); never worse than the
+    given plan. Returns (plan_j (D,), J_j at it)."""
+    plans = as_plans(problem, plans)
+    d = problem.plan_size
+    robot = RobotProblem.of_team(problem, j, plans)
+    u, f, _ = solve_robot(robot, [plans[j], np.zeros(d) if start is None else start], maxiter, ftol, gtol)
+    return u, f

@@ -196,7 +196,7 @@ class Decoder:
     @classmethod
     def for_scenario(cls, scenario) -> "Decoder":
         mpc, sw = scenario.mpc, scenario.swarm
-        return cls(scenario.robots, 2 * (mpc.horizon - 1), sw.generations, sw.particles,
+        return cls(scenario.robots, 2 * (mpc.horizon - 1), scenario.rounds, sw.particles,
                    mpc.v_max, mpc.omega_max, scenario.neighbours)
 
     def decode(self, data, key: str | None = None):

@@ -219,3 +219,69 @@ def _robot_costs(poses, plans, dt, ref, offsets, nb_index, nb_ptr, weights_p, we
         swarm_cost_into(poses[j], plans[j].copy().reshape(d, 1), dt, ref, offsets[j], terms, others, obstacles,
                         keep, out)
         costs[j] = out[0]
+
+
+@njit(cache=True)
+def plan_cost_grad(pose, plan, dt, ref, offset, terms, others, obstacles, keep, grad):
+    """J_j of one plan (D,) and its exact gradient into grad (D,): the cost swarm_cost_into
+    gives (eq. 8 through the neighbours' Coupling terms, the keep-clear hinges), by reverse
+    mode through eq. 4. What a robot's gradient solver (a best response) minimises."""
+    d = plan.shape[0]
+    h = d // 2
+    n = h + 1
+    a, b, c = terms.quadratic, terms.linear, terms.constant
+    xs, ys, ths = np.empty(n), np.empty(n), np.empty(n)
+    cs, ss = np.empty(n), np.empty(n)
+    x, y, th = pose[0], pose[1], pose[2]
+    co, si = math.cos(th), math.sin(th)
+    xs[0], ys[0], ths[0], cs[0], ss[0] = x, y, th, co, si
+    for k in range(h):
+        x, y, th, co, si = advance(x, y, th, co, si, plan[k], plan[h + k], dt)
+        xs[k + 1], ys[k + 1], ths[k + 1], cs[k + 1], ss[k + 1] = x, y, th, co, si
+    total = c
+    gx, gy, gt = np.zeros(n), np.zeros(n), np.zeros(n)  # dJ/dx, dJ/dy, dJ/dtheta of each state
+    for k in range(n):
+        ex = ref[k, 0] + offset[0] - xs[k]
+        ey = ref[k, 1] + offset[1] - ys[k]
+        et = wrap_angle(ref[k, 2] - ths[k])
+        total += (a[0] * ex - b[k, 0]) * ex + (a[1] * ey - b[k, 1]) * ey + (a[2] * et - b[k, 2]) * et
+        gx[k] -= 2.0 * a[0] * ex - b[k, 0]  # de/dx = -1
+        gy[k] -= 2.0 * a[1] * ey - b[k, 1]
+        gt[k] -= 2.0 * a[2] * et - b[k, 2]
+    reach, w_sep, w_clr = keep[0], keep[1], keep[2]
+    n_others = others.shape[0] if reach > 0.0 else 0
+    n_obstacles = obstacles.shape[0] if w_clr > 0.0 else 0
+    for k in range(1, n):
+        for o in range(n_others):
+            dx, dy = xs[k] - others[o, k, 0], ys[k] - others[o, k, 1]
+            total += w_sep * hinge2(dx, dy, reach)
+            fx, fy = hinge2_grad(dx, dy, reach, w_sep)
+            gx[k] += fx
+            gy[k] += fy
+        for q in range(n_obstacles):
+            dx, dy = segment_offset(xs[k], ys[k], obstacles[q])
+            total += w_clr * hinge2(dx, dy, obstacles[q, 5])
+            fx, fy = hinge2_grad(dx, dy, obstacles[q, 5], w_clr)
+            gx[k] += fx
+            gy[k] += fy
+    lx = ly = lt = 0.0
+    for k in range(h, 0, -1):  # state k = f(state k-1, v_{k-1}, omega_{k-1})
+        lx += gx[k]
+        ly += gy[k]
+        lt += gt[k]
+        co, si = cs[k - 1], ss[k - 1]
+        grad[k - 1] = dt * (lx * co + ly * si)
+        grad[h + k - 1] = dt * lt
+        lt += dt * plan[k - 1] * (ly * co - lx * si)
+    return total
+
+
+@njit(cache=True, inline="always")
+def hinge2_grad(dx, dy, reach, w):
+    """d/d(dx, dy) of w max(0, reach - |(dx, dy)|)^2 (zero where the hinge is off or |.| = 0)."""
+    d = math.sqrt(dx * dx + dy * dy)
+    h = reach - d
+    if h <= 0.0 or d == 0.0:
+        return 0.0, 0.0
+    f = -2.0 * w * h / d
+    return f * dx, f * dy

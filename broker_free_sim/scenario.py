@@ -14,6 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
+from broker_free_sim import controllers as controllers_mod
 from broker_free_sim import faults as faults_mod
 from broker_free_sim import formation, reference
 from broker_free_sim import safety as safety_mod
@@ -24,7 +25,7 @@ SCENARIO_DIR = Path(__file__).resolve().parent.parent / "scenarios"
 DEFAULT_SCENARIO = SCENARIO_DIR / "paper_triangle.toml"
 MODES = ("sync", "async", "realtime")
 NEIGHBOUR_SEEDS = ("newest", "current", "none")
-CONTROLLERS = ("cpso", "central-pso", "central-opt")
+CONTROLLERS = tuple(controllers_mod.CONTROLLERS)  # broker_free_sim/controllers.py registers them
 
 
 @dataclass(frozen=True)
@@ -108,7 +109,8 @@ class Scenario:
     recording: Recording = field(default_factory=Recording)
     safety: safety_mod.Safety = field(default_factory=safety_mod.Safety)  # bodies, obstacles, keeping clear
     description: str = ""
-    controller: str = "cpso"  # the paper's CPSO, or a centralised baseline (in-process): central-pso, central-opt
+    controller: str = "cpso"  # a name of broker_free_sim/controllers.py: cpso (the paper's), dmpc, central-opt, ...
+    params: dict = field(default_factory=dict)  # each registered controller's parameter table, validated
     gap_every: int = 0  # K: measure CPSO's optimality and Nash gaps every K ticks (0: never)
     formation_name: str = "explicit"
     graph_name: str = "explicit"
@@ -121,6 +123,21 @@ class Scenario:
     @property
     def ticks(self) -> int:
         return int(round(self.duration / self.dt))
+
+    @property
+    def rounds(self) -> int:
+        """The controller's exchange rounds per control step, its warm start not counted
+        (CPSO's generations, dmpc's iterations)."""
+        where = controllers_mod.CONTROLLERS[self.controller].rounds
+        if not where:
+            return 1
+        table, key = where.split(".")
+        return getattr(self.swarm, key) if table == "swarm" else self.params[table][key]
+
+    @property
+    def distributed(self) -> bool:
+        """The controller runs one instance per robot (else one for the team, in-process)."""
+        return controllers_mod.CONTROLLERS[self.controller].distributed
 
 
 # ---------------------------------------------------------------- loading
@@ -232,12 +249,15 @@ def from_dict(raw: dict) -> Scenario:
     swarm = _swarm(top.table("swarm"))
     network = _network(top.table("network"), count, dt)
     recording = _recording(top.table("recording"))
+    params = {name: _controller_params(top.table(name), reg.params)
+              for name, reg in controllers_mod.CONTROLLERS.items() if reg.params}
     top.close()
     for arr in (poses, offsets):
         arr.setflags(write=False)
     return Scenario(name=name, seed=seed, duration=duration, dt=dt, initial_poses=poses,
                     offsets=offsets, neighbours=neighbours, reference=ref, mpc=mpc, swarm=swarm,
                     network=network, recording=recording, safety=safety, description=description, controller=controller,
+                    params=params,
                     gap_every=gap_every, formation_name=formation_name,
                     graph_name=graph_name, source=raw)
 
@@ -343,6 +363,14 @@ def _network(t: Table, count: int, dt: float) -> Network:
                             "generation must fit")
     t.close()
     return network
+
+
+def _controller_params(t: Table, params: dict) -> dict:
+    """A controller's parameter table ([dmpc], ...): each key of its registration, typed by its default."""
+    out = {name: t.number(name, p.default, lo=p.lo, hi=p.hi, lo_open=p.lo_open, integer=isinstance(p.default, int))
+           for name, p in params.items()}
+    t.close()
+    return out
 
 
 def _recording(t: Table) -> Recording:

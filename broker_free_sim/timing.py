@@ -33,25 +33,27 @@ def to_ns(seconds: float) -> int:
 class Timing:
     """The simulated schedule of every robot's exchange rounds (see the module docstring).
 
-    In the wall-clock modes (async, realtime) the budget is not simulated: every robot
-    plans for all G generations and the wall clock stops it.
+    `rounds[j]`: the rounds (CPSO's generations, dmpc's iterations) robot j runs a tick
+    after its warm start, those of the controller that fit its compute budget. In the
+    wall-clock modes (async, realtime) the budget is not simulated: every robot plans for
+    all its rounds and the wall clock stops it.
     """
 
     def __init__(self, scenario):
-        net, sw = scenario.network, scenario.swarm
+        net, sw = scenario.network, scenario.swarm  # rounds: generations (CPSO), iterations (dmpc)
         self.dt, self.tick_ns = scenario.dt, to_ns(scenario.dt)
         self.generation_ns = tuple(to_ns(t) for t in net.generation_times(scenario.robots))
         self.every = sw.exchange_every
         if net.mode == "sync":
             budget_ns = to_ns(net.budget(scenario.dt))
-            self.generations = tuple(min(sw.generations, budget_ns // t) for t in self.generation_ns)
+            self.rounds = tuple(min(scenario.rounds, budget_ns // t) for t in self.generation_ns)
         else:
-            self.generations = (sw.generations,) * scenario.robots
+            self.rounds = (scenario.rounds,) * scenario.robots
 
     @property
     def lockstep(self) -> bool:
         """Every robot runs at one pace: their rounds fall at the same times."""
-        return len(set(self.generation_ns)) == 1 and len(set(self.generations)) == 1
+        return len(set(self.generation_ns)) == 1 and len(set(self.rounds)) == 1
 
     def round_time(self, robot: int, tick: int, generation: int) -> int:
         """ns: when robot's round (tick, generation) happens."""
@@ -59,11 +61,11 @@ class Timing:
 
     def exchanges_at(self, robot: int, generation: int) -> bool:
         """Whether robot publishes a best after this generation."""
-        return generation % self.every == 0 or generation == self.generations[robot]
+        return generation % self.every == 0 or generation == self.rounds[robot]
 
     def next_stamp(self, robot: int, tick: int, generation: int) -> tuple[int, int]:
         """The (tick, generation) of the best robot sends after the one of (tick, generation)."""
-        last = self.generations[robot]
+        last = self.rounds[robot]
         if generation >= last:
             return tick + 1, 0
         return tick, min((generation // self.every + 1) * self.every, last)

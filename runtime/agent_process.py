@@ -18,7 +18,7 @@ from __future__ import annotations
 import math
 import time
 
-from agents.agent import Agent, run_steps
+from agents.controller import create, run_steps
 from broker_free_sim.faults import link_model
 from broker_free_sim.inbox import Inbox, telemetry
 from broker_free_sim.messages import Best, State
@@ -30,7 +30,7 @@ class AgentProcess:
     def __init__(self, node: Node, robot: int):
         sc = node.scenario
         self.node, self.robot = node, robot
-        self.agent = Agent(sc, robot)
+        self.agent = create(sc, robot)
         self.timing = Timing(sc)
         self.inbox = Inbox(robot, self.agent.neighbours, self.timing, link_model(sc.network.faults, sc.seed))
         self.mode = sc.network.mode

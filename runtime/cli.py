@@ -13,6 +13,7 @@ from typing import Callable
 
 from broker_free_sim.faults import JITTER_DISTRIBUTIONS
 from broker_free_sim.formation import GRAPHS, PATTERNS
+from broker_free_sim.controllers import CONTROLLERS as REGISTRY
 from broker_free_sim.scenario import CONTROLLERS, MODES, NEIGHBOUR_SEEDS, ScenarioError
 
 
@@ -48,9 +49,8 @@ SAFETY = "safety (bodies, obstacles, keeping clear)"
 FAILURES = "agent failures and real time (distributed runtime)"
 FLAGS = (
     Flag("duration", "duration", "simulated seconds", metavar="S"),
-    Flag("controller", "controller", "cpso (the paper's, default), or a centralised baseline with the same cost: "
-         "central-pso (one swarm over the joint plan, CPSO's rollout budget), central-opt (exact joint minimum "
-         "by L-BFGS-B); the baselines run --inprocess", str, choices=CONTROLLERS),
+    Flag("controller", "controller", "; ".join(f"{name}: {reg.help}" for name, reg in REGISTRY.items()), str,
+         choices=CONTROLLERS),
     Flag("gap-every", "gap_every", "every K ticks, measure how far the plans are from the joint optimum "
          "(optimality gap) and from each robot's best response (Nash gap); 0: never (default)", int, "K"),
     Flag("seed", "seed", "run seed (every random draw derives from it)", int),
@@ -113,7 +113,9 @@ FLAGS = (
          str, "ROBOT@T", repeat=True, group=FAILURES),
     Flag("speed", "network.speed", "realtime mode: wall-clock speed-up of the plant (default 1)", metavar="X",
          group=FAILURES),
-)
+) + tuple(Flag(p.flag, f"{name}.{key}", f"{name}: {p.help} (default {p.default:g})", type(p.default),
+               "N" if isinstance(p.default, int) else "X", group=f"controller {name}")
+          for name, reg in REGISTRY.items() for key, p in reg.params.items() if p.flag)
 FLAG_OF_FIELD = {f.field: f for f in FLAGS}
 
 

@@ -14,16 +14,12 @@ from pathlib import Path
 
 import numpy as np
 
-from agents.agent import Agent, run_steps
-from agents.central import CentralController
-from agents.central import controls as central_controls
+from agents.controller import create, implementation, run_steps
 from agents.gaps import GapMeter
-from agents.problem import JointProblem
 from broker_free_sim.bus import LocalBus
 from broker_free_sim.codec import wire_size
 from broker_free_sim.faults import FailureSchedule, link_model
 from broker_free_sim.inbox import Inbox, telemetry
-from broker_free_sim.messages import Control, Telemetry
 from broker_free_sim.plant import Plant
 from broker_free_sim.runlog import RunLog, TelemetryLog, safety_summary, summary, write_outputs
 from broker_free_sim.scenario import Scenario
@@ -39,8 +35,10 @@ class InProcessRun:
         self.scenario = scenario
         self.bus = bus or LocalBus()
         self.plant = Plant(scenario, GapMeter(scenario) if scenario.gap_every else None)
-        self.central = None if scenario.controller == "cpso" else CentralController(scenario, scenario.controller)
-        self.agents = [Agent(scenario, j) for j in range(scenario.robots)] if self.central is None else []
+        # a centralised controller plans for the whole team; a distributed one is one agent per robot
+        self.central = None if scenario.distributed else implementation(scenario.controller)(scenario,
+                                                                                               scenario.controller)
+        self.agents = [create(scenario, j) for j in range(scenario.robots)] if self.central is None else []
         self.log = RunLog(scenario, stream_to)
         self.step_times: list[float] = []
         self.timing = Timing(scenario)
@@ -54,7 +52,7 @@ class InProcessRun:
                           for i in range(scenario.robots)]  # of robot i's bests
         self.bus.subscribe("state/*", lambda s: self.states.__setitem__(s.robot, s))
         self.bus.subscribe("control/*", lambda c: self.controls.__setitem__(c.robot, c))
-        self.telemetry = TelemetryLog(scenario.swarm.generations if self.central is None else None)
+        self.telemetry = TelemetryLog(scenario.rounds if scenario.distributed else None)
         self.bus.subscribe("telemetry/*", self.telemetry.add)
         self.active = [True] * scenario.robots
         self.failures = FailureSchedule(net)
@@ -74,7 +72,7 @@ class InProcessRun:
             self.active[j] = False
             return True
         if what == "restart" and not self.active[j]:
-            self.active[j], self.agents[j] = True, Agent(self.scenario, j)
+            self.active[j], self.agents[j] = True, create(self.scenario, j)
             self.inbox[j] = self.new_inbox(j)  # a new process: it heard nothing while it was gone
             return True
         return False
@@ -114,16 +112,11 @@ class InProcessRun:
         return record
 
     def central_step(self, k: int) -> None:
-        """A centralised baseline's step: one joint plan from every robot's state, a control
-        per robot, and per robot the solver's report."""
+        """A centralised controller's step: one joint plan from every robot's state; a
+        control and the solver's telemetry per robot."""
         poses = np.array([self.states[j].pose for j in range(self.scenario.robots)])
-        plans, report = self.central.control_step(k, poses, self.plant.speeds)
-        problem = JointProblem.from_scenario(self.scenario, k, poses, self.plant.speeds)
-        for j, (v, omega, plan, cost, predictions) in enumerate(central_controls(problem, plans)):
-            self.bus.publish(Control(j, k, v, omega, plan, cost, predictions))
-            self.bus.publish(Telemetry(j, k, report["best_cost"], np.full(len(report["best_cost"]), np.nan),
-                                       report["compute_s"], iterations=report["iterations"],
-                                       grad_norm=report["grad_norm"]))
+        for msg in self.central.team_step(k, poses, self.plant.speeds):
+            self.bus.publish(msg)
 
     def run(self, progress: Progress | None = None) -> None:
         while not self.plant.done:

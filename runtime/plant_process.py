@@ -27,7 +27,7 @@ class PlantProcess:
         self.node, self.scenario = node, sc
         self.plant = Plant(sc, GapMeter(sc) if sc.gap_every else None)  # gaps: measured here, between ticks
         self.log = RunLog(sc, stream_to=out_dir / "metrics.csv")
-        self.telemetry = TelemetryLog(sc.swarm.generations)
+        self.telemetry = TelemetryLog(sc.rounds)
         self.controls: dict[int, Control] = {}
         self.step_times: list[float] = []
         self.realtime = sc.network.mode == "realtime"

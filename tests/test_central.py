@@ -243,3 +243,62 @@ def test_cpsos_gaps_are_small_after_3_s_and_the_same_in_both_runtimes(tmp_path):
     code, _, err = run_to_end(*args, "--quiet", "--no-record", "--out", tmp_path / "d")
     assert code == 0, err
     assert (tmp_path / "d" / "metrics.csv").read_text() == csv_text  # the plant process measures the same
+
+
+# ---------------------------------------------------------------- one robot's problem and the distributed controllers
+
+
+def test_a_robots_cost_and_gradient_are_the_swarms_cost_and_its_finite_differences():
+    _, pr = paper_problem()
+    rng = np.random.default_rng(12)
+    plans = random_plans(pr, rng, 0.3)
+    for j in range(pr.robots):
+        robot = solvers.RobotProblem.of_team(pr, j, plans)
+        u = plans[j]
+        f, g = robot.cost_and_grad(u)
+        assert f == pytest.approx(problem.robot_costs(pr, plans)[j], rel=1e-11)
+        h, fd = 1e-6, np.empty_like(u)
+        for i in range(u.size):
+            e = np.zeros_like(u)
+            e[i] = h
+            fd[i] = (robot.cost(u + e) - robot.cost(u - e)) / (2 * h)
+        np.testing.assert_allclose(g, fd, rtol=0, atol=1e-7 * np.abs(g).max())
+
+
+@pytest.mark.parametrize("name", ["dmpc", "gradient"])
+def test_a_distributed_controller_runs_in_both_runtimes_alike_with_drops(tmp_path, name):
+    """dmpc (3 best responses a step) and the README's example (gradient steps), 30 %
+    of the plans lost: the distributed run equals the in-process one, and the team forms
+    (e_F over the second half below a quarter of its initial 0.21 m, which robots that
+    stood still would keep; measured: dmpc 0.004 m, the gradient steps 0.026 m)."""
+    from tests.test_distributed import EXACT, inprocess, run_to_end
+    args = ["paper_tuned", "--controller", name, "--duration", "3", "--drop", "0.3", *EXACT]
+    if name == "dmpc":
+        args += ["--iterations", "3"]
+    code, _, err = run_to_end(*args, "--quiet", "--no-record", "--out", tmp_path / "d")
+    assert code == 0, err
+    assert (tmp_path / "d" / "metrics.csv").read_text() == inprocess(tmp_path, "i", *args)
+    import json
+    s = json.loads((tmp_path / "d" / "summary.json").read_text())
+    rounds = 3 if name == "dmpc" else 20
+    assert s["controller"] == name and s["messages"]["sent"] == 3 * 30 * (rounds + 1)
+    e_f = s["formation_error"]
+    assert e_f["mean_last_half"] < e_f["initial"] / 4
+
+
+def test_dmpc_converges_to_the_neighbours_best_responses():
+    """In lockstep with enough rounds dmpc's plans are a Nash equilibrium of the step: each
+    robot's plan is (nearly) its best response to the others'."""
+    from agents.controller import create, run_steps
+    from broker_free_sim.messages import State
+    sc = scenario.load("paper_tuned", {"controller": "dmpc", "dmpc.iterations": 30})
+    poses = np.asarray(sc.initial_poses, float) + np.array([[0.02, 0.0, 0.0], [0.0, -0.03, 0.1], [0.0, 0.0, 0.0]])
+    agents = [create(sc, j) for j in range(3)]
+
+    def exchange(bests):
+        return {j: [b for i, b in bests.items() if i != j] for j in bests}
+    controls = run_steps({j: a.control_step(State(j, 0, 0.0, poses[j])) for j, a in enumerate(agents)}, exchange)
+    pr = problem.JointProblem.from_scenario(sc, 0, poses)
+    plans = np.array([controls[j].plan for j in range(3)])
+    assert gaps.nash_gap(pr, plans) < 1e-4  # measured: 1.2e-5 at the default relaxation
+    assert all(a.last_spreads[-1] < a.last_spreads[0] / 100 for a in agents)  # the steps shrink

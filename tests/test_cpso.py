@@ -2,7 +2,7 @@ import numpy as np
 import pytest
 
 from agents import cpso
-from agents.agent import Agent, robot_rng
+from agents.controller import create as Agent, robot_rng
 from broker_free_sim import scenario
 
 

@@ -51,7 +51,7 @@ def test_neighbour_graphs():
     assert formation.graph_neighbours("explicit", 3, [[0, 2]]) == ((2,), (), (0,))
 
 
-@pytest.mark.parametrize("kind", sorted(KINDS))
+@pytest.mark.parametrize("kind", sorted(set(KINDS) - {"fixed"}))
 def test_reference_heading_is_the_direction_of_motion(kind):
     params = dict(KINDS[kind])
     if kind == "waypoints":
@@ -63,6 +63,11 @@ def test_reference_heading_is_the_direction_of_motion(kind):
     moving = np.hypot(b[:, 1] - a[:, 1], b[:, 0] - a[:, 0]) > 1e-9
     diff = np.angle(np.exp(1j * (heading - ref.poses(t)[:, 2])))
     assert moving.any() and np.abs(diff[moving]).max() < 1e-4
+
+
+def test_a_fixed_reference_stays_put_with_its_heading():
+    ref = Reference("fixed", {"point": (1.5, -2.0), "heading": 2.5})
+    np.testing.assert_array_equal(ref.poses(np.linspace(0.0, 30.0, 7)), np.tile([1.5, -2.0, 2.5], (7, 1)))
 
 
 def test_overrides_change_count_pattern_and_swarm():

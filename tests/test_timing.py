@@ -8,7 +8,7 @@ import math
 import numpy as np
 import pytest
 
-from agents.agent import Agent, run_steps
+from agents.controller import create as Agent, run_steps
 from broker_free_sim import scenario
 from broker_free_sim.faults import FaultModel, LinkParams, parse_faults
 from broker_free_sim.inbox import Inbox
@@ -25,7 +25,7 @@ def best(robot, tick, generation, seq, final=False):
 def test_rounds_fall_every_generation_time_and_exchange_every_k():
     sc = scenario.load(None, {"network.generation_time": 0.002, "swarm.generations": 12, "swarm.exchange_every": 5})
     t = Timing(sc)
-    assert t.tick_ns == 100 * MS and t.generations == (12, 12, 12)
+    assert t.tick_ns == 100 * MS and t.rounds == (12, 12, 12)
     assert t.round_time(1, 3, 7) == 300 * MS + 14 * MS
     assert [g for g in range(13) if t.exchanges_at(0, g)] == [0, 5, 10, 12]
     assert [t.next_stamp(0, 3, g) for g in (0, 4, 5, 10, 11, 12)] == [(3, 5), (3, 5), (3, 10), (3, 12), (3, 12), (4, 0)]
@@ -34,8 +34,8 @@ def test_rounds_fall_every_generation_time_and_exchange_every_k():
 
 def test_the_budget_cuts_the_generations_a_tick_holds():
     sc = scenario.load(None, {"network.generation_time": [0.002, 0.003, 0.0005], "network.compute_budget": 0.05})
-    assert Timing(sc).generations == (25, 16, 100)  # floor(50 ms / T), at most G = 100
-    assert Timing(scenario.load(None, {"network.generation_time": 0.0015})).generations == (66, 66, 66)  # dt = 100 ms
+    assert Timing(sc).rounds == (25, 16, 100)  # floor(50 ms / T), at most G = 100
+    assert Timing(scenario.load(None, {"network.generation_time": 0.0015})).rounds == (66, 66, 66)  # dt = 100 ms
 
 
 def test_a_link_sends_first_in_first_out_at_its_bandwidth_and_drops_at_a_full_queue():

@@ -190,7 +190,7 @@ class Recorder:
         self.scenario, self.path, self.run_id = scenario, Path(path), run_id
         self.flush_ticks, self.compact = max(1, int(flush_ticks)), compact
         m = self.m = scenario.robots
-        self.dt, self.generations = scenario.dt, scenario.swarm.generations
+        self.dt, self.generations = scenario.dt, scenario.rounds
         self.prediction_dt, self.horizon = scenario.mpc.prediction_dt, scenario.mpc.horizon
         self.offsets = np.asarray(scenario.offsets, dtype=float)
         self.arrow_length = 0.5 * slot_spacing(scenario)  # a heading arrow reaches half way to the next slot

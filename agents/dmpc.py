@@ -1,0 +1,69 @@
+"""Iterative best-response distributed MPC (the Jacobi scheme): a conventional distributed
+MPC beside CPSO, on the same cost, links and exchange.
+
+Each round r of a control step (`dmpc.iterations` of them), robot j solves its own MPC
+problem exactly, its neighbours' plans fixed at the last ones it received: L-BFGS-B on
+the analytic gradient of J_j (agents/solvers.py, the best response the gap meter
+measures with), warm-started from its current plan. It then moves part of the way:
+u <- u + relaxation (u* - u), and sends u to its neighbours, who do the same at once.
+
+Why the default relaxation of 0.5 (measured, seed 0): simultaneous full best responses
+(relaxation 1, pure Jacobi) settle a step fastest where the coupling is mild (paper_tuned:
+a Nash gap of 1e-7 after 30 rounds, 1e-5 with half steps), but each robot answers the
+others' last plans, which are moving as well. On swap, where the keep-clear hinges
+couple the robots hard, full steps collide: in 20 s four contacts (smallest separation
+0.178 m for bodies of 0.1), each robot stepping at once into the room the others' last
+plans left free. Half steps keep them clear (0.249 m), at a price: the robots then settle
+in a standstill around the centre, each waiting for the others, and never complete the
+swap (full steps complete it). Both converge on paper_tuned (e_F 1.3e-6 m with half
+steps, 4.0e-6 with full ones, 20 s). Each round costs one L-BFGS-B solve of 2(N-1)
+variables.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from agents.controller import DistributedController
+from agents.solvers import RobotProblem, solve_robot
+
+
+class DMPCAgent(DistributedController):
+    def __init__(self, scenario, robot: int):
+        super().__init__(scenario, robot)
+        self.relaxation = scenario.params["dmpc"]["relaxation"]
+        self.u = self.plan.copy()
+        self.cost = 0.0
+        self._ref = np.empty((0, 3))
+        self.solver_iterations = 0
+
+    def problem(self) -> RobotProblem:
+        """J_j against the neighbours' plans held now, the rest of the step fixed."""
+        terms, others = self.context(self._ref)
+        b = self.bounds
+        return RobotProblem(self._pose, self._ref, self.offset, terms, others, self.obstacles, self.keep,
+                            self.scenario.mpc.prediction_dt, b.lo, b.hi)
+
+    def begin(self, tick, pose, ref, warm) -> None:
+        self._ref = ref
+        self.u = np.clip(warm, self.bounds.lo, self.bounds.hi)
+        self.solver_iterations = 0
+
+    def round(self, r: int, last: int) -> tuple[float, float]:
+        """A damped best response: returns J_j of the new plan and the step's length."""
+        problem = self.problem()
+        best, _, iterations = solve_robot(problem, [self.u])
+        self.solver_iterations += iterations
+        step = self.relaxation * (best - self.u)
+        self.u = self.u + step
+        self.cost = problem.cost(self.u)
+        return self.cost, float(np.sqrt(np.mean(step ** 2)))
+
+    def plan_now(self) -> tuple[np.ndarray, float]:
+        return self.u.copy(), self.cost
+
+    def report(self, tick: int) -> dict:
+        out = super().report(tick)
+        _, g = self.problem().cost_and_grad(self.u)
+        out["grad_norm"] = float(np.max(np.abs(self.u - np.clip(self.u - g, self.bounds.lo, self.bounds.hi))))
+        return out

@@ -1,0 +1,44 @@
+"""The README's example of a distributed controller: a fixed number of projected gradient
+steps on each robot's own cost J_j, its neighbours' plans fixed at the last ones it
+received, exchanged after every step like CPSO's bests.
+
+    u <- clip(u - step_size * grad J_j(u), lower bounds, upper bounds)
+
+`gradient.steps` rounds a control step (its rounds), `gradient.step_size` the step. Not a
+good controller (a fixed step on a cost whose curvature varies by orders of magnitude),
+but a complete one in forty lines: it gets the exchange, the fault model, simulated
+time, the metrics and the recording from the runtimes, like any other.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from agents.controller import DistributedController
+from agents.solvers import RobotProblem
+
+
+class GradientAgent(DistributedController):
+    def __init__(self, scenario, robot: int):
+        super().__init__(scenario, robot)
+        self.step_size = scenario.params["gradient"]["step_size"]
+        self.u, self.cost, self._ref = self.plan.copy(), 0.0, np.empty((0, 3))
+
+    def begin(self, tick, pose, ref, warm) -> None:
+        """Start the step from the warm start: the last plan shifted by one input."""
+        self._ref, self.u = ref, np.clip(warm, self.bounds.lo, self.bounds.hi)
+
+    def round(self, r: int, last: int) -> tuple[float, float]:
+        """One projected gradient step against the neighbours' plans held now; returns the
+        cost before the step and the step's length."""
+        terms, others = self.context(self._ref)
+        b = self.bounds
+        problem = RobotProblem(self._pose, self._ref, self.offset, terms, others, self.obstacles, self.keep,
+                               self.scenario.mpc.prediction_dt, b.lo, b.hi)
+        self.cost, grad = problem.cost_and_grad(self.u)
+        moved = np.clip(self.u - self.step_size * grad, b.lo, b.hi)
+        step, self.u = moved - self.u, moved
+        return self.cost, float(np.sqrt(np.mean(step ** 2)))
+
+    def plan_now(self) -> tuple[np.ndarray, float]:
+        return self.u.copy(), self.cost
