@@ -67,6 +67,23 @@ def create(scenario: Scenario, robot: int) -> "DistributedController":
     return implementation(scenario.controller)(scenario, robot)
 
 
+def warm_up(scenario: Scenario) -> None:
+    """Load (or compile) the kernels robot 0's controller runs, with a tiny swarm of the
+    same types and no team: before an agent joins a run, so that its first control step
+    does not compile for seconds and blow every exchange timeout. numba keeps what it
+    compiles on disk, so later processes only load it."""
+    from dataclasses import replace  # noqa: PLC0415
+
+    sc = replace(scenario, swarm=replace(scenario.swarm, particles=4, generations=2, exchange_every=1),
+                 params={name: {**p, **{k: 2 for k in p if k in ("iterations", "steps")}}
+                         for name, p in scenario.params.items()},
+                 network=replace(scenario.network, mode="sync", compute_budget=None))
+    controller = create(sc, 0)
+    run_steps({0: controller.control_step(State(0, 0, 0.0, np.asarray(sc.initial_poses[0], float)))},
+              lambda bests: {0: []})
+    controller.report(0)
+
+
 class DistributedController:
     """What every distributed controller shares (see the module docstring): the
     neighbours' plans and their ages, what the robot senses, the round loop with its

@@ -28,7 +28,10 @@ class CPSOAgent(DistributedController):
 
     def begin(self, tick, pose, ref, warm) -> None:
         b = self.bounds
-        seeds = [warm] + self.neighbour_seeds(tick)
+        if tick == 0 and self.scenario.swarm.first_step == "random":
+            seeds = []  # every particle drawn: no plan of before to seed with
+        else:
+            seeds = [warm] + self.neighbour_seeds(tick)
         self.swarm = cpso.initial_swarm(seeds, b.lo, b.hi, self.scenario.swarm.particles, self.rng)
         self._r = np.empty((2,) + self.swarm.x.shape)
         self._ref = ref

@@ -70,6 +70,11 @@ class GapMeter:
                 _relative_excess(team_cost(pr, plans, True), potential.cost), nash_gap(pr, plans, joint.plans))
 
 
+def gap_meter(scenario) -> GapMeter | None:
+    """The plant's gap meter when the scenario measures gaps (gap_every > 0)."""
+    return GapMeter(scenario) if scenario.gap_every else None
+
+
 def _relative_excess(value: float, best: float) -> float:
     """(value - min(best, value)) / min(best, value): never negative."""
     best = min(best, value)

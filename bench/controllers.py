@@ -16,7 +16,8 @@ generation: 11 rounds a step, dmpc's), dmpc (10 damped best responses), central-
 central-opt. Per scenario, variant and link condition, the mean and the half-width of
 the 95 % interval over the seeds (Student's t) of: e_T and e_F (means over the second
 half), the closed-loop cost (sum of J_j of the plans followed, mean over the second
-half), the Nash gap (median after 3 s of the gaps measured every --gap-every ticks; the
+half), smoothness (rms change of v between ticks, over the robots, second half), the
+Nash gap (median after 3 s of the gaps measured every --gap-every ticks; the
 optimality and potential gaps go to the CSV), collisions per run (with bodies or
 obstacles), rounds (bests a robot sends per step), kB a robot sends per step over all its
 links, and the median control-step time. OUT (--out, default runs/controllers-<timestamp>/) gets
@@ -56,8 +57,9 @@ VARIANTS = {  # name: (label, scenario overrides)
     "central-opt": ("central-opt", {"controller": "central-opt"}),
 }
 DEFAULT_VARIANTS = ("cpso", "cpso-30", "central-pso", "central-opt")
-FIGURES = ("e_T", "e_F", "closed_loop_cost", "nash_gap", "collisions", "rounds", "kB", "step_ms")
-HEADS = ("e_T [m]", "e_F [m]", "closed-loop cost", "Nash gap", "collisions", "rounds", "kB / step", "step [ms]")
+FIGURES = ("e_T", "e_F", "closed_loop_cost", "smoothness", "nash_gap", "collisions", "rounds", "kB", "step_ms")
+HEADS = ("e_T [m]", "e_F [m]", "closed-loop cost", "smoothness [m/s]", "Nash gap", "collisions", "rounds", "kB / step",
+         "step [ms]")
 GAPS = ("optimality_gap", "potential_gap", "nash_gap")
 
 
@@ -69,9 +71,11 @@ def run_one(source: dict, out: str) -> dict:
         s = run_inprocess(scenario_mod.from_dict(source), Path(out), quiet=True, plots=False)
         cols = load_metrics(Path(out) / "metrics.csv")
         m, per_step = s["messages"], s["ticks"] * s["robots"]
+        v = np.column_stack([cols[f"v_{j}"] for j in range(s["robots"])])[len(cols["t"]) // 2:]  # 2nd half
         return {"status": "ok", "e_T": s["tracking_error"]["mean_last_half"],
                 "e_F": s["formation_error"]["mean_last_half"],
                 "closed_loop_cost": s["closed_loop_cost"]["mean_last_half"],
+                "smoothness": float(np.sqrt(np.mean(np.diff(v, axis=0) ** 2))),
                 "nash_gap": (s.get("nash_gap") or {}).get("median_after_3s"),
                 "collisions": s["safety"]["collisions"] if "safety" in s else None,
                 "rounds": m["sent"] / per_step if per_step else None,
@@ -159,7 +163,8 @@ def write_outputs(out: Path, a, conds, rows: dict) -> None:
     lines = [f"# Controllers: {', '.join(a.scenarios)}, in-process, {a.duration:g} s, seeds "
              f"{' '.join(map(str, a.seeds))}", "",
              "Mean ± half-width of the 95 % confidence interval over the seeds. e_T, e_F [m] and the closed-loop "
-             "cost: means over the second half; Nash gap: median after 3 s of the gaps measured every "
+             "cost: means over the second half; smoothness: rms change of v between ticks [m/s]; Nash gap: median "
+             "after 3 s of the gaps measured every "
              f"{a.gap_every} ticks; collisions per run; rounds and kB: bests and kilobytes a robot sends per step; "
              "step: median control-step time [ms].", "",
              "| scenario | controller | link | " + " | ".join(HEADS) + " |",

@@ -131,8 +131,10 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--grid", type=parse_axis, action="append", metavar="NAME=V1,V2,...",
                    help="an axis: a numeric scenario flag and its values; repeat for a product "
                         "(default: drop=0,0.3,0.6,0.9)")
-    g.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2, 3, 4], metavar="SEED",
-                   help="run seeds (default 0 1 2 3 4); at least 2 for an interval")
+    seeds = g.add_mutually_exclusive_group()
+    seeds.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2, 3, 4], metavar="SEED",
+                       help="run seeds (default 0 1 2 3 4); at least 2 for an interval")
+    seeds.add_argument("--seed-count", type=int, metavar="N", help="seeds 0 to N - 1 (e.g. 40)")
     r = p.add_argument_group("every run")
     r.add_argument("--runtime", choices=RUNTIMES, default="inprocess",
                    help="inprocess (one process per run) or distributed (Zenoh peer processes); default inprocess")
@@ -141,6 +143,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help=f"runs at once (default: the number of cores, {os.cpu_count()}, in-process; 1 distributed, "
                         "each run being several processes already)")
     o.add_argument("--out", type=Path, default=None, metavar="DIR", help="output folder (default runs/sweep-<timestamp>/)")
+    o.add_argument("--baseline", action="append", default=None, metavar="NAME=VALUE",
+                   help="compare every cell against the cell with this axis at this value (bench/compare.py: "
+                        "differences with 95 %% intervals, Welch's p, seeds for significance) into compare.md")
     cli.add_scenario_flags(p)
     p.set_defaults(duration=20.0)
     return p
@@ -410,11 +415,21 @@ def main(argv=None) -> int:
             parser.error(f"--{a.flag.name} is a grid axis: give it either as --grid or as a flag")
     if args.jobs is not None and args.jobs < 1:
         parser.error("--jobs must be >= 1")
+    if args.seed_count is not None:
+        if args.seed_count < 1:
+            parser.error("--seed-count must be >= 1")
+        args.seeds = list(range(args.seed_count))
     if min(args.seeds) < 0:
         parser.error("--seeds must be >= 0")
     if args.runtime == "inprocess" and args.mode not in (None, "sync"):
         parser.error(f"--mode {args.mode} runs on the wall clock: add --runtime distributed (in-process runs are in "
                      "simulated time, sync mode)")
+    if args.baseline:
+        from bench.compare import CompareError, parse_baseline
+        try:
+            parse_baseline(args.baseline, names)
+        except CompareError as e:
+            parser.error(str(e))
     seeds = list(dict.fromkeys(args.seeds))
     points = [Point(cell, s) for cell in itertools.product(*(a.values for a in axes)) for s in seeds]
     try:
@@ -443,6 +458,9 @@ def main(argv=None) -> int:
         print(f"\n{PROG}: interrupted; the finished runs are in {out / 'runs.csv'}", file=sys.stderr)
         return 130
     write_outputs(out, axes, points, rows, about)
+    if args.baseline:
+        from bench import compare
+        print(compare.write(out, compare.compare(out, compare.parse_baseline(args.baseline, names))))
     failed = sum(r["status"] != "ok" for r in rows.values())
     print(f"{PROG}: {len(points)} runs in {time.perf_counter() - t0:.1f} s, {failed} failed; {out / 'sweep.md'}, "
           "sweep.csv, runs.csv, sweep.png", file=sys.stderr)

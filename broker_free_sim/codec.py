@@ -23,7 +23,7 @@ from typing import Callable
 import msgpack
 import numpy as np
 
-from broker_free_sim.messages import KINDS, SCHEMA_VERSION, Best, Flag, Floats, Int, Ints, Plan, Pose, Real
+from broker_free_sim.messages import KINDS, SCHEMA_VERSION, Best, Bool, Floats, Int, Ints, Plan, Pose, Real
 
 MAX_MESSAGE_BYTES = 1 << 20
 MAX_ARRAY_LEN = 1 << 16
@@ -62,7 +62,7 @@ def _iarr(a) -> list:
     return [_I8, a.shape, a.tobytes()]
 
 
-_ENCODE = {Int: int, Real: float, Flag: bool, Floats: _farr, Pose: _farr, Plan: _farr, Ints: _iarr}
+_ENCODE = {Int: int, Real: float, Bool: bool, Floats: _farr, Pose: _farr, Plan: _farr, Ints: _iarr}
 _FIELDS = {cls: tuple((f.name, f.metadata["spec"]) for f in fields(cls)) for cls in KINDS.values()}
 _ENCODERS = {cls: tuple((name, _ENCODE[type(s)]) for name, s in specs) for cls, specs in _FIELDS.items()}
 assert not {name for specs in _FIELDS.values() for name, _ in specs} & set(_HEADER), "a field named like a header key"
@@ -190,8 +190,9 @@ class Decoder:
         self._fields = {kind: tuple((name, self._checker(name, s)) for name, s in _FIELDS[cls])
                         for kind, cls in KINDS.items()}
         self._keys = {kind: frozenset(_HEADER + tuple(name for name, _ in _FIELDS[cls])) for kind, cls in KINDS.items()}
-        self._own_keys = {kind: ([f"{kind}/{j}" for j in range(self.robots)] if "robot" in self._keys[kind] else kind)
-                          for kind in KINDS}  # the bus key each message travels on, as Message.key() gives it
+        # the bus key each message travels on, as its key() gives it
+        self._own_keys = {kind: ([f"{cls.TOPIC}/{j}" for j in range(self.robots)] if "robot" in self._keys[kind]
+                                 else cls.TOPIC) for kind, cls in KINDS.items()}
 
     @classmethod
     def for_scenario(cls, scenario) -> "Decoder":
@@ -273,7 +274,7 @@ class Decoder:
                     raise DecodeError(f"{name}: {_show(x)} is not a finite{' non-negative' if nonneg else ''} "
                                       f"float{limit_text}" + (" (NaN only at generation 0)" if nan_at_start else ""))
                 return x
-        elif type(s) is Flag:
+        elif type(s) is Bool:
             def check(x, done):
                 if type(x) is not bool:
                     raise DecodeError(f"{name}: {_show(x)} is not a bool")

@@ -144,7 +144,7 @@ class Inbox:
         tick, gen = stamp
         return [i for k, i in enumerate(self.neighbours)
                 if self.settled[k] < stamp and self.finished[k] < tick and self.absent[k] != tick
-                and (gen == 0 or (self.seen[k] or NONE)[0] == tick) and (alive is None or alive(i))]
+                and (gen == 0 or (self.seen[k] or NONE) >= (tick, 0)) and (alive is None or alive(i))]
 
     def finals_pending(self, tick: int, running) -> list[int]:
         """The neighbours running ticks (running(i): a live agent past its start-up) whose

@@ -3,7 +3,8 @@
 A message is a frozen dataclass; every field carries a `spec` in its metadata saying what
 it holds on the wire: its type, its shape and its bounds. The codec (`codec.py`) derives
 the wire keys (the field names), the encoding and every check of untrusted bytes from
-these declarations; `key()` gives the bus key a message travels on. Adding a field is
+these declarations; `key()` gives the bus key a message travels on: its TOPIC, and its
+robot's id for a robot's message. Adding a field is
 one line here.
 """
 
@@ -11,6 +12,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field, fields
+from typing import ClassVar
 
 import numpy as np
 
@@ -46,7 +48,7 @@ class Real:
 
 
 @dataclass(frozen=True)
-class Flag:
+class Bool:
     """A bool."""
 
 
@@ -117,6 +119,8 @@ class State:
     sensed_ids: np.ndarray = spec(Ints((None,), robot_ids=True), default_factory=_ints0)
     sensed: np.ndarray = spec(Floats(("=sensed_ids", 4)), default_factory=_floats0(0, 4))
 
+    TOPIC: ClassVar[str] = "state"
+
     def key(self) -> str:
         return f"state/{self.robot}"
 
@@ -131,8 +135,10 @@ class Best:
     pose: np.ndarray = spec(Pose())  # robot j's pose at tick k, the plan's starting point
     plan: np.ndarray = spec(Plan())
     cost: float = spec(Real(nonneg=True, nan_at_start=True))
-    final: bool = spec(Flag(), default=False)  # the last generation of the tick: nobody waits for a reply
+    final: bool = spec(Bool(), default=False)  # the last generation of the tick: nobody waits for a reply
     seq: int = spec(COUNT, default=0)  # the sender's message number: the fault model's draws key on it
+
+    TOPIC: ClassVar[str] = "best"
 
     def key(self) -> str:
         return f"best/{self.robot}"
@@ -152,6 +158,8 @@ class Control:
     plan: np.ndarray = spec(Plan())
     cost: float = spec(Real(nonneg=True))
     predictions: np.ndarray = spec(Floats(("neighbours_of_robot", "horizon", 2), nan=True))
+
+    TOPIC: ClassVar[str] = "control"
 
     def key(self) -> str:
         return f"control/{self.robot}"
@@ -185,6 +193,7 @@ class Telemetry:
     publish_s: float = spec(Real(nonneg=True), default=0.0, time_split=True)
     decode_s: float = spec(Real(nonneg=True), default=0.0, time_split=True)
     agent_step_s: float = spec(Real(nonneg=True), default=0.0, time_split=True)  # the whole step: state to control
+    peak_rss_mb: float = spec(Real(nonneg=True), default=0.0)  # the agent process's peak resident memory so far
     iterations: int = spec(COUNT, default=0)  # the solver's: generations run (PSO) or L-BFGS-B iterations
     grad_norm: float = spec(Real(nonneg=True, nan=True), default=math.nan)  # projected gradient at the solution
     sent: int = spec(COUNT, default=0)
@@ -199,12 +208,14 @@ class Telemetry:
     age: np.ndarray = spec(Ints(PER_LINK, lo=-1), default_factory=_ints0)
     endpoints: np.ndarray = spec(Floats(("<=particles", 2)), default_factory=_floats0(0, 2))  # particles' end points
 
+    TOPIC: ClassVar[str] = "telemetry"
+
     def key(self) -> str:
         return f"telemetry/{self.robot}"
 
 
 @dataclass(frozen=True, slots=True)
-class Metrics:
+class TickRecord:
     """Plant, per tick k: the record of the tick. The errors and poses at k, the inputs
     applied over [k, k+1), and which of them were the plant's fallback.
 
@@ -217,7 +228,8 @@ class Metrics:
     scenario gap_every ticks, NaN at the others): how far the plans followed are from the
     joint optimum of the team cost and of the game's potential, and the Nash gap (see
     agents/gaps.py GapMeter). The safety metrics (broker_free_sim/safety.py) are those of
-    the true poses at k.
+    the true poses at k. `inputs` are what the plant applies (after an input delay and a
+    rate limit, broker_free_sim/disturbances.py), `commanded` what the controls asked for.
     """
 
     tick: int = spec(COUNT)
@@ -236,12 +248,15 @@ class Metrics:
     reference: np.ndarray = spec(Pose())  # X_r at t
     poses: np.ndarray = spec(Floats(("robots", 3)))
     inputs: np.ndarray = spec(Floats(("robots", 2)))  # (v, omega) applied until tick k + 1
+    commanded: np.ndarray = spec(Floats(("robots", 2)))  # (v, omega) the controls asked for at k (or the fallback)
     fallback: np.ndarray = spec(Ints(("robots",), hi=1))  # 1: the input was the fallback
 
+    TOPIC: ClassVar[str] = "record"
+
     def key(self) -> str:
-        return "metrics"
+        return "record"
 
 
-KINDS = {cls.__name__.lower(): cls for cls in (State, Best, Control, Telemetry, Metrics)}
+KINDS = {cls.__name__.lower(): cls for cls in (State, Best, Control, Telemetry, TickRecord)}
 LINK_COUNTS = tuple(f.name for f in fields(Telemetry) if f.metadata.get("link_count"))
 TIME_SPLIT = tuple(f.name for f in fields(Telemetry) if f.metadata.get("time_split"))

@@ -1,7 +1,10 @@
 """The plant: integrates every robot's control over delta t and reports the tick's record.
 
 `Plant` is a plain object with a step function, `advance`; the in-process runtime calls
-it directly and the plant process wraps it in a transport.
+it directly and the plant process wraps it in a transport. It keeps the true poses; with
+the scenario's [plant] disturbances (broker_free_sim/disturbances.py) the agents are told
+measured poses and the bodies move by imperfect actuators, and every metric is still
+computed on the truth.
 """
 
 from __future__ import annotations
@@ -12,7 +15,8 @@ from typing import Mapping
 import numpy as np
 
 from broker_free_sim.cost import robot_costs
-from broker_free_sim.messages import Control, Metrics, State
+from broker_free_sim.disturbances import MEASUREMENT, PROCESS, SENSING, Actuators, Noise, draw
+from broker_free_sim.messages import Control, TickRecord, State
 from broker_free_sim.metrics import formation_metrics
 from broker_free_sim.model import step as model_step
 from broker_free_sim.safety import SafetyMeter, sensed_states, sensing_tracks
@@ -35,7 +39,11 @@ class Plant:
         self.plan_len = 2 * (mpc.horizon - 1)
         self.horizon_times = np.arange(mpc.horizon) * mpc.prediction_dt
         self.weights = (np.asarray(mpc.P, float), np.asarray(mpc.Q, float))
-        self.links = [(i, j) for j, nb in enumerate(scenario.neighbours) for i in nb]  # i -> j, Metrics' order
+        self.links = [(i, j) for j, nb in enumerate(scenario.neighbours) for i in nb]  # i -> j, TickRecord's order
+        d = scenario.plant
+        self.actuators = Actuators(d, m, scenario.seed)
+        self.process_noise = Noise(d.process_noise, scenario.seed, PROCESS, m)
+        self.measurement_noise = Noise(d.measurement_noise, scenario.seed, MEASUREMENT, m)
 
     @property
     def t(self) -> float:
@@ -46,9 +54,19 @@ class Plant:
         return self.tick >= self.scenario.ticks
 
     def states(self) -> list[State]:
-        """Each robot's pose, and what it senses of the others (safety.sense_radius)."""
+        """Each robot's pose, and what it senses of the others (safety.sense_radius): as its
+        sensors measure them (the truth plus the measurement noise)."""
         sensed = sensed_states(self.poses, self.speeds, self.scenario.safety)
-        return [State(j, self.tick, self.t, self.poses[j].copy(), *sensed[j]) for j in range(self.scenario.robots)]
+        out = []
+        for j in range(self.scenario.robots):
+            pose = self.poses[j] + self.measurement_noise.of(j, self.tick)
+            ids, others = sensed[j]
+            if self.measurement_noise.on and len(ids):  # the robots it senses, by the same sensors
+                others = others.copy()
+                others[:, :3] += self.measurement_noise.scale * draw(self.scenario.seed, SENSING, j, self.tick,
+                                                                     (len(ids), 3))
+            out.append(State(j, self.tick, self.t, pose, ids, others))
+        return out
 
     def fallback_plan(self, robot: int) -> np.ndarray:
         """What the robot does without a new control: the rest of its last plan, then standstill."""
@@ -66,7 +84,7 @@ class Plant:
         plan = self.fallback_plan(robot)
         return float(plan[0]), float(plan[self.plan_len // 2])
 
-    def advance(self, controls: Mapping[int, Control]) -> Metrics:
+    def advance(self, controls: Mapping[int, Control]) -> TickRecord:
         """Apply tick k's controls (a missing or stale one gets the fallback) and step to k + 1.
 
         Returns the record of tick k: its errors and poses, the inputs applied over
@@ -85,21 +103,30 @@ class Plant:
         if self.gaps is not None and sc.gap_every and self.tick % sc.gap_every == 0:
             gaps = self.gaps.measure(self.tick, poses, plans, self.speeds)
         h = self.plan_len // 2
-        inputs = plans[:, [0, h]]
+        commanded = plans[:, [0, h]]
+        inputs, realised = self.actuators.apply(commanded)
         fell_back = np.array([j not in fresh for j in range(m)], np.int64)
         for j in range(m):
             if j in fresh:
                 self.last_plan[j] = (self.tick, fresh[j].plan)
-            self.poses[j] = model_step(self.poses[j], inputs[j, 0], inputs[j, 1], sc.dt)
-        self.speeds = inputs[:, 0].copy()
-        record = Metrics(self.tick, self.t, e_t, e_f, closed_loop_cost, prediction_error, *gaps, separation,
-                         clearance, contacts, slots, ref, poses, inputs, fell_back)
+            self.poses[j] = model_step(self.poses[j], realised[j, 0], realised[j, 1], sc.dt)
+            self.poses[j] += self.process_noise.of(j, self.tick)
+        self.speeds = realised[:, 0].copy()
+        record = TickRecord(self.tick, self.t, e_t, e_f, closed_loop_cost, prediction_error, *gaps, separation,
+                            clearance, contacts, slots, ref, poses, inputs, commanded, fell_back)
         self.fallback_ticks += fell_back
         self.tick += 1
         return record
 
+    def disturbances(self) -> dict | None:
+        """summary.json's `plant`: the settings and the noise each robot really got (RMS)."""
+        if not self.scenario.plant.active:
+            return None
+        return {**self.actuators.settings(), "process_noise_rms": self.process_noise.rms(),
+                "measurement_noise_rms": self.measurement_noise.rms()}
+
     def evaluate(self, poses, plans, fresh) -> tuple[float, np.ndarray]:
-        """The tick's closed-loop cost and per-link prediction errors (see Metrics)."""
+        """The tick's closed-loop cost and per-link prediction errors (see TickRecord)."""
         sc = self.scenario
         mpc = sc.mpc
         ref = sc.reference.poses(self.t + self.horizon_times)

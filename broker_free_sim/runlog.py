@@ -10,7 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
-from broker_free_sim.messages import LINK_COUNTS, TIME_SPLIT, Metrics
+from broker_free_sim.messages import LINK_COUNTS, TIME_SPLIT, TickRecord
 from broker_free_sim.scenario import Scenario
 
 
@@ -24,7 +24,7 @@ class RunLog:
     def __init__(self, scenario: Scenario, stream_to: Path | None = None):
         self.scenario = scenario
         self.rows: list[list[float]] = []
-        self.link_errors: list[np.ndarray] = []  # per tick: prediction_error of each link, Metrics' order
+        self.link_errors: list[np.ndarray] = []  # per tick: prediction_error of each link, TickRecord' order
         m = scenario.robots
         self.header = list(TICK_COLUMNS) + [
             f"{name}_{j}" for j in range(m) for name in ("x", "y", "theta", "v", "omega")]
@@ -36,8 +36,8 @@ class RunLog:
             self._writer = csv.writer(self._stream)
             self._writer.writerow(self.header)
 
-    def add(self, metrics: Metrics) -> None:
-        """The row of one tick's record (the plant's Metrics)."""
+    def add(self, metrics: TickRecord) -> None:
+        """The row of one tick's record (the plant's TickRecord)."""
         per_robot = np.column_stack([metrics.poses, metrics.inputs]).ravel().tolist()
         maybe = [None if math.isnan(g) else g for g in (metrics.optimality_gap, metrics.potential_gap, metrics.nash_gap,
                                                         metrics.min_separation, metrics.min_clearance)]
@@ -179,6 +179,7 @@ class TelemetryLog:
         self.links: dict[str, dict[str, int]] = {}
         self.sent_by: dict[int, int] = {}  # robot -> best messages it published
         self.ticks_seen: dict[int, int] = {}  # robot -> last tick reported
+        self.peak_rss_mb: dict[int, float] = {}  # robot -> its agent process's peak memory (distributed)
 
     def add(self, tel) -> None:
         for name, values in self.times.items():
@@ -188,6 +189,8 @@ class TelemetryLog:
         self.sent_by[tel.robot] = self.sent_by.get(tel.robot, 0) + int(tel.sent)
         self.rejected += int(tel.rejected)
         self.ticks_seen[tel.robot] = max(tel.tick, self.ticks_seen.get(tel.robot, -1))
+        if tel.peak_rss_mb:
+            self.peak_rss_mb[tel.robot] = max(tel.peak_rss_mb, self.peak_rss_mb.get(tel.robot, 0.0))
         for k, sender in enumerate(tel.neighbours.tolist()):
             link = self.links.setdefault(f"{sender}->{tel.robot}", dict.fromkeys(LINK_COUNTS + ("max_age",), 0))
             for name in LINK_COUNTS:

@@ -20,7 +20,7 @@ from the pose and speed the plant reports in its State (used for a neighbour onl
 no usable plan of it is held). A robot that is neither a neighbour nor within the sensing
 radius is invisible to j.
 
-Metrics, on the true poses (`SafetyMeter`): the smallest centre distance over all pairs
+TickRecord, on the true poses (`SafetyMeter`): the smallest centre distance over all pairs
 of robots, the smallest distance from a body to an obstacle's edge, and collisions: a
 pair of bodies, or a body and an obstacle, overlapping, each counted once at its onset.
 """

@@ -15,6 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from broker_free_sim import controllers as controllers_mod
+from broker_free_sim import disturbances as disturbances_mod
 from broker_free_sim import faults as faults_mod
 from broker_free_sim import formation, reference
 from broker_free_sim import safety as safety_mod
@@ -25,6 +26,7 @@ SCENARIO_DIR = Path(__file__).resolve().parent.parent / "scenarios"
 DEFAULT_SCENARIO = SCENARIO_DIR / "paper_triangle.toml"
 MODES = ("sync", "async", "realtime")
 NEIGHBOUR_SEEDS = ("newest", "current", "none")
+FIRST_STEPS = ("standstill", "random")
 CONTROLLERS = tuple(controllers_mod.CONTROLLERS)  # broker_free_sim/controllers.py registers them
 
 
@@ -42,6 +44,9 @@ class Swarm:
     # neighbour's newest best, advanced to this tick (in lockstep its warm start of this tick);
     # "current", only those of this tick (none when a delay holds them back); "none".
     neighbour_seeds: str = "newest"
+    # The first control step's swarm: "standstill", seeded with the warm start and the
+    # neighbours' (all standstill: there is no earlier plan), or "random", every particle drawn.
+    first_step: str = "standstill"
 
 
 @dataclass(frozen=True)
@@ -108,6 +113,7 @@ class Scenario:
     network: Network = field(default_factory=Network)
     recording: Recording = field(default_factory=Recording)
     safety: safety_mod.Safety = field(default_factory=safety_mod.Safety)  # bodies, obstacles, keeping clear
+    plant: disturbances_mod.Disturbances = field(default_factory=disturbances_mod.Disturbances)  # noise, mismatch
     description: str = ""
     controller: str = "cpso"  # a name of broker_free_sim/controllers.py: cpso (the paper's), dmpc, central-opt, ...
     params: dict = field(default_factory=dict)  # each registered controller's parameter table, validated
@@ -249,6 +255,7 @@ def from_dict(raw: dict) -> Scenario:
     swarm = _swarm(top.table("swarm"))
     network = _network(top.table("network"), count, dt)
     recording = _recording(top.table("recording"))
+    plant = disturbances_mod.parse(top.table("plant"))
     params = {name: _controller_params(top.table(name), reg.params)
               for name, reg in controllers_mod.CONTROLLERS.items() if reg.params}
     top.close()
@@ -256,7 +263,8 @@ def from_dict(raw: dict) -> Scenario:
         arr.setflags(write=False)
     return Scenario(name=name, seed=seed, duration=duration, dt=dt, initial_poses=poses,
                     offsets=offsets, neighbours=neighbours, reference=ref, mpc=mpc, swarm=swarm,
-                    network=network, recording=recording, safety=safety, description=description, controller=controller,
+                    network=network, recording=recording, safety=safety, plant=plant, description=description,
+                    controller=controller,
                     params=params,
                     gap_every=gap_every, formation_name=formation_name,
                     graph_name=graph_name, source=raw)
@@ -331,6 +339,7 @@ def _swarm(t: Table) -> Swarm:
         velocity_limit=t.number("velocity_limit", d.velocity_limit, lo=0.0, hi=1.0, lo_open=True),
         exchange_every=t.number("exchange_every", d.exchange_every, lo=1, hi=100_000, integer=True),
         neighbour_seeds=t.choice("neighbour_seeds", d.neighbour_seeds, NEIGHBOUR_SEEDS),
+        first_step=t.choice("first_step", d.first_step, FIRST_STEPS),
     )
     t.close()
     return swarm

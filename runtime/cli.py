@@ -14,7 +14,7 @@ from typing import Callable
 from broker_free_sim.faults import JITTER_DISTRIBUTIONS
 from broker_free_sim.formation import GRAPHS, PATTERNS
 from broker_free_sim.controllers import CONTROLLERS as REGISTRY
-from broker_free_sim.scenario import CONTROLLERS, MODES, NEIGHBOUR_SEEDS, ScenarioError
+from broker_free_sim.scenario import CONTROLLERS, FIRST_STEPS, MODES, NEIGHBOUR_SEEDS, ScenarioError
 
 
 @dataclass(frozen=True)
@@ -46,6 +46,7 @@ class Flag:
 
 FAULTS = "communication faults (robot-to-robot links; seeded, reproducible)"
 SAFETY = "safety (bodies, obstacles, keeping clear)"
+PLANT = "the plant's imperfections (seeded by run seed, robot and tick; off by default)"
 FAILURES = "agent failures and real time (distributed runtime)"
 FLAGS = (
     Flag("duration", "duration", "simulated seconds", metavar="S"),
@@ -62,6 +63,9 @@ FLAGS = (
     Flag("neighbour-seeds", "swarm.neighbour_seeds", "which neighbours' bests seed the first swarm of a tick: "
          "newest (default: each one's newest, advanced to the tick), current (only those of the tick itself), "
          "none", str, choices=NEIGHBOUR_SEEDS),
+    Flag("first-step", "swarm.first_step", "the first control step's swarm: standstill (default: seeded with "
+         "the warm start and the neighbours', standstill plans at the first step) or random (every particle drawn)",
+         str, choices=FIRST_STEPS),
     Flag("robots", "robots.count", "number of robots; they start on their formation slots (named pattern)",
          int, "N"),
     Flag("formation", "formation.pattern", "named formation pattern", str, choices=PATTERNS),
@@ -88,6 +92,17 @@ FLAGS = (
     Flag("sense-radius", "safety.sense_radius", "robots within this distance of a robot are sensed and kept clear "
          "of at constant velocity, m (default 0: only the graph neighbours, through their plans)", metavar="M",
          group=SAFETY),
+    Flag("process-noise", "plant.process_noise", "Gaussian noise on each true pose after each step: m and rad per "
+         "tick", metavar=("S_XY", "S_THETA"), nargs=2, group=PLANT),
+    Flag("measurement-noise", "plant.measurement_noise", "Gaussian noise on the poses the agents are told (their own "
+         "and those they sense); every metric uses the truth: m and rad", metavar=("S_XY", "S_THETA"), nargs=2,
+         group=PLANT),
+    Flag("mismatch", "plant.mismatch", "the actuators realise g v and g omega, each gain drawn per robot in [1 - M, "
+         "1 + M]; the controllers keep the nominal model", metavar="M", group=PLANT),
+    Flag("rate-limit", "plant.rate_limit", "the applied v and omega change by at most DV and DOMEGA a tick",
+         metavar=("DV", "DOMEGA"), nargs=2, group=PLANT),
+    Flag("input-delay", "plant.input_delay", "the control of tick k is applied at tick k + K (the plant holds the "
+         "last input meanwhile; the agents are not told)", int, "K", group=PLANT),
     Flag("delay", "network.faults.delay", "fixed delay of every robot-to-robot link, ms", metavar="MS",
          scale=1e-3, group=FAULTS),
     Flag("jitter", "network.faults.jitter", "jitter added to the delay, ms", metavar="MS", scale=1e-3,
@@ -191,7 +206,7 @@ class Progress:
         sys.stderr.flush()
 
     def tick(self, record) -> None:
-        """Progress after a tick's record (the plant's Metrics)."""
+        """Progress after a tick's record (the plant's TickRecord)."""
         self.update(record.tick + 1, f"e_T {record.e_T:.4f} e_F {record.e_F:.4f}")
 
     def close(self) -> None:

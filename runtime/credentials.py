@@ -8,7 +8,7 @@ be made for the run. Peers talk mutual TLS: a process without a certificate of t
 cannot open a session with any peer. Every peer applies the same access-control rules,
 deny by default, to what comes in from each certificate's common name: agent j may put
 only best/j, control/j and telemetry/j and declare only its liveliness tokens; the plant
-only state/* and metrics; the logger nothing but its tokens; each may subscribe only to
+only state/* and record; the logger nothing but its tokens; each may subscribe only to
 what its role reads.
 
 Why not Zenoh's user/password authentication: in a mesh of peers each side of a link
@@ -24,19 +24,12 @@ a file); a role started by hand reads them from `--credentials FILE`, written by
 from __future__ import annotations
 
 import base64
-import datetime as dt
 import json
 import os
 import stat
 from dataclasses import dataclass
 from pathlib import Path
 
-from cryptography import x509
-from cryptography.hazmat.primitives import hashes, serialization
-from cryptography.hazmat.primitives.asymmetric import ec
-from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
-
-VALID_FOR = dt.timedelta(days=30)
 
 
 class CredentialsError(ValueError):
@@ -102,42 +95,15 @@ def roles(robots: int, logger: bool = True) -> list[str]:
     return ["plant"] + [f"agent:{j}" for j in range(robots)] + (["logger"] if logger else [])
 
 
-def make(run_id: str, role_names) -> dict[str, Credentials]:
-    """Fresh credentials for every role of a run: a new authority, a certificate per role."""
-    ca_key = ec.generate_private_key(ec.SECP256R1())
-    ca_name = x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, f"formation-mpc run {run_id}")])
-    now = dt.datetime.now(dt.timezone.utc)
-    ca = (_builder(ca_name, ca_name, ca_key.public_key(), now)
-          .add_extension(x509.BasicConstraints(ca=True, path_length=0), critical=True)
-          .add_extension(_usage(cert_sign=True), critical=True)
-          .sign(ca_key, hashes.SHA256()))
-    ca_pem = ca.public_bytes(serialization.Encoding.PEM)
-    out = {}
-    for role in role_names:
-        key = ec.generate_private_key(ec.SECP256R1())
-        cert = (_builder(x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, role)]), ca_name, key.public_key(), now)
-                .add_extension(x509.BasicConstraints(ca=False, path_length=None), critical=True)
-                .add_extension(_usage(cert_sign=False), critical=True)
-                .add_extension(x509.ExtendedKeyUsage([ExtendedKeyUsageOID.SERVER_AUTH,
-                                                      ExtendedKeyUsageOID.CLIENT_AUTH]), critical=False)
-                .add_extension(x509.SubjectAlternativeName([x509.DNSName("localhost")]), critical=False)
-                .sign(ca_key, hashes.SHA256()))
-        out[role] = Credentials(run_id, role, ca_pem, cert.public_bytes(serialization.Encoding.PEM),
-                                key.private_bytes(serialization.Encoding.PEM, serialization.PrivateFormat.PKCS8,
-                                                  serialization.NoEncryption()))
-    return out  # the authority's key goes out of scope here: no more certificates for this run
+# ---------------------------------------------------------------- making them
 
 
-def _builder(subject, issuer, public_key, now) -> x509.CertificateBuilder:
-    return (x509.CertificateBuilder().subject_name(subject).issuer_name(issuer).public_key(public_key)
-            .serial_number(x509.random_serial_number())
-            .not_valid_before(now - dt.timedelta(minutes=5)).not_valid_after(now + VALID_FOR))
-
-
-def _usage(cert_sign: bool) -> x509.KeyUsage:
-    return x509.KeyUsage(digital_signature=True, key_cert_sign=cert_sign, crl_sign=cert_sign,
-                         content_commitment=False, key_encipherment=False, data_encipherment=False,
-                         key_agreement=False, encipher_only=False, decipher_only=False)
+def make(run_id: str, role_names) -> dict[str, "Credentials"]:
+    """A fresh certificate authority for the run and a certificate per role, signed by it
+    (runtime/certificates.py: only the launcher and --make-credentials load the
+    cryptography it takes; a role only reads its credentials)."""
+    from runtime.certificates import make as make_certificates  # noqa: PLC0415
+    return make_certificates(run_id, role_names)
 
 
 # ---------------------------------------------------------------- access control
@@ -146,9 +112,9 @@ def _usage(cert_sign: bool) -> x509.KeyUsage:
 def role_keys(role: str, neighbours) -> tuple[list[str], list[str], list[str]]:
     """(keys it may put, keys it may subscribe to, liveliness tokens it may declare), run-relative."""
     if role == "plant":
-        puts, subs, name = [f"state/{j}" for j in range(len(neighbours))] + ["metrics"], ["control/*", "telemetry/*"], role
+        puts, subs, name = [f"state/{j}" for j in range(len(neighbours))] + ["record"], ["control/*", "telemetry/*"], role
     elif role == "logger":
-        puts, subs, name = [], ["state/*", "control/*", "telemetry/*", "metrics"], role
+        puts, subs, name = [], ["state/*", "control/*", "telemetry/*", "record"], role
     else:
         j = int(role.split(":")[1])
         puts = [f"best/{j}", f"control/{j}", f"telemetry/{j}"]

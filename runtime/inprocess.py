@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from agents.controller import create, implementation, run_steps
-from agents.gaps import GapMeter
+from agents.gaps import gap_meter
 from broker_free_sim.bus import LocalBus
 from broker_free_sim.codec import wire_size
 from broker_free_sim.faults import FailureSchedule, link_model
@@ -25,6 +25,7 @@ from broker_free_sim.runlog import RunLog, TelemetryLog, safety_summary, summary
 from broker_free_sim.scenario import Scenario
 from broker_free_sim.timing import Timing
 from runtime.cli import Progress, summary_table
+from runtime.memory import peak_rss_mb
 
 
 class InProcessRun:
@@ -34,7 +35,7 @@ class InProcessRun:
             raise ValueError(f"{net.mode} mode runs on the wall clock: use the distributed runtime")
         self.scenario = scenario
         self.bus = bus or LocalBus()
-        self.plant = Plant(scenario, GapMeter(scenario) if scenario.gap_every else None)
+        self.plant = Plant(scenario, gap_meter(scenario))
         # a centralised controller plans for the whole team; a distributed one is one agent per robot
         self.central = None if scenario.distributed else implementation(scenario.controller)(scenario,
                                                                                                scenario.controller)
@@ -134,7 +135,7 @@ def run_inprocess(scenario: Scenario, out_dir: Path, quiet: bool = False, record
     run = InProcessRun(scenario, stream_to=out_dir / "metrics.csv")
     recorder = None
     if record is not None:
-        from viz.recording import Recorder
+        from viz.recorder import Recorder
         record.parent.mkdir(parents=True, exist_ok=True)
         recorder = Recorder(scenario, record, run_id=f"{scenario.name}-seed{scenario.seed}-inprocess")
         run.bus.subscribe("**", recorder.log_message)  # the same messages the logger process gets
@@ -148,6 +149,7 @@ def run_inprocess(scenario: Scenario, out_dir: Path, quiet: bool = False, record
                          messages=run.telemetry.messages(run.plant.t), generations=run.telemetry.generations(),
                          fallback_ticks=int(run.plant.fallback_ticks.sum()),
                          safety=safety_summary(run.plant.safety, scenario),
+                         peak_rss_mb={"inprocess": round(peak_rss_mb(), 1)}, plant=run.plant.disturbances(),
                          agent_events=run.failures.events)
         write_outputs(out_dir, run.log, result)
         if recorder is not None:

@@ -20,6 +20,7 @@ from pathlib import Path
 
 from runtime import credentials
 from runtime.cli import summary_table
+from runtime.memory import peak_rss_mb
 from runtime.roles import role_options, run_role, warm_up
 from runtime.signals import Shutdown, install_signal_handlers
 from runtime.transport import configure_zenoh_runtime
@@ -60,6 +61,7 @@ class Launch:
         self.endpoints: dict[str, str] = {}
         self.ctx = mp.get_context("spawn")  # a child forked after Zenoh was loaded hangs
         self.plant_conn, self._plant_end = self.ctx.Pipe()
+        self.logger_peak_mb: float | None = None  # the logger reports to no one: watched from here
 
     def roles(self) -> list[str]:
         return credentials.roles(self.scenario.robots, logger=self.record is not None)
@@ -108,6 +110,7 @@ class Launch:
         while True:
             ready = wait([p.sentinel for p in self.procs.values() if p.exitcode is None] + [self.plant_conn],
                          timeout=0.5)
+            self.watch_logger()
             if self.plant_conn in ready:
                 try:
                     self.carry_out(self.plant_conn.recv())
@@ -123,6 +126,13 @@ class Launch:
                     self.report(role, p)
                     return 1
 
+    def watch_logger(self) -> None:
+        """Note the logger's peak memory while it runs (its high-water mark only grows)."""
+        logger = self.procs.get("logger")
+        peak = None if logger is None else peak_rss_mb(logger.pid)
+        if peak is not None:
+            self.logger_peak_mb = max(peak, self.logger_peak_mb or 0.0)
+
     def report(self, role: str, p: mp.Process) -> None:
         print(f"launch.py: {role} (pid {p.pid}) ended unexpectedly: {describe_exit(p.exitcode)}; "
               "stopping the others", file=sys.stderr)
@@ -132,6 +142,7 @@ class Launch:
         them all, they end by themselves first; otherwise SIGTERM at once (the plant still
         writes the ticks done). Whatever is left after the grace time gets SIGKILL."""
         procs = list(self.procs.values()) + self.retired
+        self.watch_logger()
         if wait_first:
             deadline = time.monotonic() + grace_s
             for p in procs:
@@ -167,7 +178,13 @@ def run_distributed(scenario, out_dir: Path, quiet: bool = False, record: Path |
     finally:
         launch.stop(wait_first)
     summary_path = out_dir / "summary.json"
-    if summary_path.exists():
+    if summary_path.exists():  # the plant wrote it: add the memory of the processes that report to no one
+        summary = json.loads(summary_path.read_text())
+        peaks = summary.setdefault("peak_rss_mb", {})
+        if launch.logger_peak_mb is not None:
+            peaks["logger"] = round(launch.logger_peak_mb, 1)
+        peaks["launcher"] = round(peak_rss_mb(), 1)
+        summary_path.write_text(json.dumps(summary, indent=2) + "\n")
         from viz.plots import make_plots_or_warn
         make_plots_or_warn(out_dir)
     if summary_path.exists() and not quiet:

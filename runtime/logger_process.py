@@ -1,5 +1,5 @@
 """The Rerun logger as its own process: subscribe to what the recording draws (states,
-controls, telemetry, metrics; not the hundreds of best particles per tick), feed the
+controls, telemetry, the plant's tick records; not the hundreds of best particles per tick), feed the
 Recorder, write one .rrd. It ends when the plant is gone (the run is over), after a
 short grace for the last messages, and closes the file on every path. A robot whose
 agent goes is logged as lost only once the plant's next tick shows the run went on."""
@@ -10,9 +10,9 @@ import json
 import time
 from pathlib import Path
 
-from broker_free_sim.messages import Metrics
+from broker_free_sim.messages import TickRecord
 from runtime.node import Liveliness, Message, Node
-from viz.recording import Recorder
+from viz.recorder import Recorder
 
 
 def run_logger(scenario, run_id: str, listen, connect, ready_timeout: float, record: Path,
@@ -26,7 +26,7 @@ def run_logger(scenario, run_id: str, listen, connect, ready_timeout: float, rec
         if isinstance(ev, Message):
             msg = ev.msg
             recorder.log_message(msg)
-            if isinstance(msg, Metrics):
+            if isinstance(msg, TickRecord):
                 for name, tick in [(n, k) for n, k in lost.items() if msg.tick > k]:
                     recorder.warn(f"robot {name} lost at tick {tick}", tick)
                     del lost[name]
@@ -39,7 +39,7 @@ def run_logger(scenario, run_id: str, listen, connect, ready_timeout: float, rec
 
     try:
         with Node(scenario, run_id, listen, connect, credentials) as node:
-            for key in ("state/*", "control/*", "telemetry/*", "metrics"):
+            for key in ("state/*", "control/*", "telemetry/*", "record"):
                 node.bus.subscribe(key)
             node.bus.watch_alive("alive/**")
             node.bus.declare_alive("logger")

@@ -11,12 +11,13 @@ from __future__ import annotations
 import time
 from pathlib import Path
 
-from agents.gaps import GapMeter
+from agents.gaps import gap_meter
 from broker_free_sim.faults import FailureSchedule
 from broker_free_sim.messages import Control, Telemetry
 from broker_free_sim.plant import Plant
 from broker_free_sim.runlog import RunLog, TelemetryLog, percentiles_ms, safety_summary, summary, write_outputs
 from runtime.cli import Progress
+from runtime.memory import peak_rss_mb
 from runtime.node import Liveliness, Message, Node, log
 
 
@@ -25,7 +26,7 @@ class PlantProcess:
         """supervisor: a Connection to the launcher, which carries out kills and restarts."""
         sc = node.scenario
         self.node, self.scenario = node, sc
-        self.plant = Plant(sc, GapMeter(sc) if sc.gap_every else None)  # gaps: measured here, between ticks
+        self.plant = Plant(sc, gap_meter(sc))  # gaps: measured here, between ticks
         self.log = RunLog(sc, stream_to=out_dir / "metrics.csv")
         self.telemetry = TelemetryLog(sc.rounds)
         self.controls: dict[int, Control] = {}
@@ -101,7 +102,9 @@ class PlantProcess:
         return summary(self.log, "distributed", wall_s, self.step_times, step_time_ms=step,
                        messages=t.messages(self.plant.t, self.node.rejects.count), generations=t.generations(),
                        fallback_ticks=int(self.plant.fallback_ticks.sum()),
-                       safety=safety_summary(self.plant.safety, self.scenario),
+                       safety=safety_summary(self.plant.safety, self.scenario), plant=self.plant.disturbances(),
+                       peak_rss_mb={"plant": round(peak_rss_mb(), 1),
+                                    **{f"agent:{j}": round(mb, 1) for j, mb in sorted(t.peak_rss_mb.items())}},
                        deadline_misses=self.deadline_misses, agent_events=self.failures.events,
                        authenticated=self.node.authenticated)
 

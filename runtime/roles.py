@@ -11,7 +11,6 @@ import sys
 import traceback
 from pathlib import Path
 
-from broker_free_sim import scenario as scenario_mod
 from runtime.node import PeersMissing
 from runtime.signals import Shutdown, die_with_parent, install_signal_handlers
 from runtime.transport import configure_zenoh_runtime
@@ -28,20 +27,24 @@ def parse_role(role: str, robots: int) -> tuple[str, int | None]:
 
 def role_options(sc, run_id: str, listen, connect, out: Path, quiet: bool, ready_timeout: float,
                  expect_logger: bool, record: Path | None, credentials=None, parent_pid: int | None = None) -> dict:
-    """What role_main takes: plain, picklable values (they cross a spawn, through its pipe:
-    the role's credentials never appear on a command line)."""
-    return {"scenario": sc.source, "run_id": run_id, "listen": listen, "connect": list(connect),
+    """What role_main takes: picklable values (they cross a spawn, through its pipe: the
+    role's credentials never appear on a command line). The scenario is the validated
+    Scenario itself: the launcher (or launch.py --role, in the same process) read and
+    checked it once, so no child reads the raw tables again."""
+    return {"scenario": sc, "run_id": run_id, "listen": listen, "connect": list(connect),
             "out": str(out), "quiet": quiet, "ready_timeout": ready_timeout, "expect_logger": expect_logger,
             "record": str(record) if record else None, "credentials": credentials, "parent_pid": parent_pid}
 
 
 def warm_up(sc) -> None:
-    """Load (or compile) the numba kernels before joining the run: a first control step
-    that compiles for seconds would blow every exchange timeout."""
-    from runtime.inprocess import InProcessRun
-    raw = scenario_mod.apply_overrides(sc.source, {"swarm.particles": 4, "swarm.generations": 2, "duration": sc.dt})
-    raw["network"] = {"mode": "sync"}  # same kernels and types; no faults, no schedule
-    InProcessRun(scenario_mod.from_dict(raw)).tick()
+    """Load (or compile) the kernels of a run's processes in this one (the launcher, the
+    benchmarks), so that the children only load them from numba's cache: the controller's
+    (distributed ones) and the plant's."""
+    from broker_free_sim.plant import Plant  # noqa: PLC0415
+    if sc.distributed:
+        from agents.controller import warm_up as warm_up_controller  # noqa: PLC0415
+        warm_up_controller(sc)
+    Plant(sc).advance({})
 
 
 def role_main(role: str, opts: dict) -> int:
@@ -50,13 +53,14 @@ def role_main(role: str, opts: dict) -> int:
     install_signal_handlers()
     try:
         die_with_parent(opts.get("parent_pid"))
-        sc = scenario_mod.from_dict(opts["scenario"])
+        sc = opts["scenario"]
         name, robot = parse_role(role, sc.robots)
         common = dict(run_id=opts["run_id"], listen=opts.get("listen"), connect=opts.get("connect", []),
                       ready_timeout=opts.get("ready_timeout", 30.0), credentials=opts.get("credentials"))
         if name == "agent":
-            warm_up(sc)
+            from agents.controller import warm_up as warm_up_controller
             from runtime.agent_process import run_agent
+            warm_up_controller(sc)
             return run_agent(sc, robot, **common)
         if name == "plant":
             from runtime.plant_process import run_plant

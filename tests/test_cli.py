@@ -41,7 +41,9 @@ def test_every_flag_sets_a_field_the_scenario_knows():
             "delay": "1", "jitter": "1", "jitter-distribution": "normal", "drop": "0.2", "burst": ["0.1", "0.5"],
             "partition": "0|1@0-1", "kill": "1@2", "restart": "1@3", "speed": "2", "budget": "50",
             "generation-time": "2", "bandwidth": "250", "queue": "4", "neighbour-seeds": "current",
-            "radius": "0.1", "no-avoidance": [], "sense-radius": "1.5", "iterations": "7", "relaxation": "0.8"}
+            "radius": "0.1", "no-avoidance": [], "sense-radius": "1.5", "iterations": "7", "relaxation": "0.8",
+            "first-step": "random", "process-noise": ["0.001", "0.002"], "measurement-noise": ["0.003", "0.004"],
+            "mismatch": "0.1", "rate-limit": ["0.5", "1.0"], "input-delay": "2"}
     assert set(good) == {f.name for f in cli.FLAGS}
     argv = [x for name, v in good.items() for x in [f"--{name}", *([v] if isinstance(v, str) else v)]]
     sc = scenario.load(None, cli.overrides(parse(*argv)))
@@ -51,6 +53,9 @@ def test_every_flag_sets_a_field_the_scenario_knows():
     assert (sc.formation_name, sc.graph_name, net.mode, net.exchange_timeout, net.control_timeout) == (
         "line", "ring", "async", 2.0, 3.0)
     assert sc.swarm.neighbour_seeds == "current" and sc.params["dmpc"] == {"iterations": 7, "relaxation": 0.8}
+    assert sc.swarm.first_step == "random"
+    assert sc.plant.to_dict() == {"process_noise": [0.001, 0.002], "measurement_noise": [0.003, 0.004],
+                                  "mismatch": 0.1, "rate_limit": [0.5, 1.0], "input_delay": 2}
     assert (sc.safety.radius, sc.safety.avoid, sc.safety.sense_radius, sc.safety.min_separation) == (0.1, False, 1.5, 0.25)
     assert net.faults.default == LinkParams(0.001, 0.001, "normal", 0.2, (0.1, 0.5), 250.0, 4)
     assert (net.kill, net.restart, net.speed, net.compute_budget, net.generation_time) == (

@@ -17,7 +17,7 @@ from broker_free_sim import messages as msgs
 from broker_free_sim import scenario
 from broker_free_sim.bus import LocalBus
 from broker_free_sim.codec import MAX_MESSAGE_BYTES, DecodeError, Decoder, RejectLog, encode, wire_size
-from broker_free_sim.messages import KINDS, Best, Control, Metrics, State, Telemetry
+from broker_free_sim.messages import KINDS, Best, Control, TickRecord, State, Telemetry
 from runtime.inprocess import InProcessRun
 
 ROBOTS, PLAN_LEN, GENERATIONS, PARTICLES, V_MAX, OMEGA_MAX = 3, 18, 100, 100, 10.0, math.pi
@@ -57,11 +57,11 @@ def messages() -> dict[str, object]:
                                bytes_received=i8(5640, 5100), age=i8(0, -1),
                                endpoints=np.array([[0.1, 0.2], [-0.0, 5.0], [1e300, -1e-300]])),
         "telemetry_empty": Telemetry(0, 0, np.zeros(0), np.zeros(0), 0.0, 0.0),
-        "metrics": Metrics(12, 1.2, 0.007, 0.016, 0.25, np.array([0.0, 1e-3, math.nan, 2.0, -0.0, 5e-5]),
+        "record": TickRecord(12, 1.2, 0.007, 0.016, 0.25, np.array([0.0, 1e-3, math.nan, 2.0, -0.0, 5e-5]),
                            3e-4, math.nan, 0.0, 0.05, -0.01, i8(0, -1, 2).reshape(1, 3),
                            np.array([0.01, 0.0, 0.02]), np.array([1.0, 2.0, -0.5]),
                            np.arange(9.0).reshape(3, 3), np.array([[V_MAX, 0.5], [0.0, -OMEGA_MAX], [-0.0, 1e-3]]),
-                           i8(0, 1, 0)),
+                           np.array([[V_MAX, 0.5], [0.2, -1.0], [0.0, 0.0]]), i8(0, 1, 0)),
     }
 
 
@@ -138,10 +138,10 @@ def test_wire_size_is_the_encoded_length_of_every_message():
 def test_a_message_must_come_on_its_own_key(decoder):
     data = encode(messages()["best_last"])  # robot 0's best
     assert decoder.decode(data, "best/0").robot == 0
-    for key in ("best/1", "control/0", "state/0", "metrics"):
+    for key in ("best/1", "control/0", "state/0", "record"):
         with pytest.raises(DecodeError, match="sent on"):
             decoder.decode(data, key)
-    assert decoder.decode(encode(messages()["metrics"]), "metrics").tick == 12
+    assert decoder.decode(encode(messages()["record"]), "record").tick == 12
     with pytest.raises(DecodeError, match="sent on"):
         decoder.decode(encode(messages()["state"]), "state/1")  # robot 2's state
 
@@ -241,7 +241,7 @@ MALFORMED = {
     "robot_negative": (mutated("control", robot=-1), "robot -1"),
     "robot_as_str": (mutated("control", robot="2"), "robot"),
     "state_robot_7_of_3": (mutated("state", robot=7), "robot 7"),
-    "metrics_with_a_robot": (mutated("metrics", robot=0), "extra keys"),
+    "metrics_with_a_robot": (mutated("record", robot=0), "extra keys"),
     "negative_tick": (mutated("best_last", tick=-1), "tick"),
     "tick_beyond_int64": (mutated("best_last", tick=2**64 - 1), "tick"),
     "tick_as_float": (mutated("best_last", tick=3.0), "tick"),
@@ -267,13 +267,13 @@ MALFORMED = {
     "dtype_as_bytes": (mutated("best_last", pose=[b"<f8", [3], bytes(24)]), "dtype"),
     "shape_mismatch_plan": (mutated("best_last", plan=array("<f8", [17], PLAN[:17].tobytes())), "shape"),
     "shape_extra_dim": (mutated("best_last", pose=array("<f8", [3, 1], bytes(24))), "shape"),
-    "shape_of_bools": (mutated("metrics", poses=array("<f8", [True, 3], bytes(24))), "shape"),
+    "shape_of_bools": (mutated("record", poses=array("<f8", [True, 3], bytes(24))), "shape"),
     "shape_not_a_list": (mutated("best_last", pose=["<f8", 3, bytes(24)]), "shape"),
-    "shape_huge": (mutated("metrics", poses=array("<f8", [2**62, 0], b"")), "shape"),
-    "slot_error_not_per_robot": (mutated("metrics", slot_error=array("<f8", [2], bytes(16))), "shape"),
-    "poses_wrong_rows": (mutated("metrics", poses=array("<f8", [2, 3], bytes(48))), "shape"),
-    "inputs_not_pairs": (mutated("metrics", inputs=array("<f8", [3, 3], bytes(72))), "shape"),
-    "nan_in_inputs": (mutated("metrics", inputs=array("<f8", [3, 2], f8(0.0, 0.0, math.nan, 0.0, 0.0, 0.0))),
+    "shape_huge": (mutated("record", poses=array("<f8", [2**62, 0], b"")), "shape"),
+    "slot_error_not_per_robot": (mutated("record", slot_error=array("<f8", [2], bytes(16))), "shape"),
+    "poses_wrong_rows": (mutated("record", poses=array("<f8", [2, 3], bytes(48))), "shape"),
+    "inputs_not_pairs": (mutated("record", inputs=array("<f8", [3, 3], bytes(72))), "shape"),
+    "nan_in_inputs": (mutated("record", inputs=array("<f8", [3, 2], f8(0.0, 0.0, math.nan, 0.0, 0.0, 0.0))),
                       "non-finite"),
     "endpoints_not_pairs": (mutated("telemetry", endpoints=array("<f8", [3], bytes(24))), "shape"),
     "buffer_short": (mutated("best_last", plan=array("<f8", [18], PLAN.tobytes()[:-1])), "bytes of data for shape"),
@@ -283,7 +283,7 @@ MALFORMED = {
     "array_as_map": (mutated("best_last", pose={"dtype": "<f8"}), "not a [dtype"),
     "nan_in_pose": (mutated("best_last", pose=array("<f8", [3], f8(0.0, math.nan, 0.0))), "non-finite"),
     "inf_in_pose": (mutated("state", pose=array("<f8", [3], f8(math.inf, 0.0, 0.0))), "non-finite"),
-    "nan_in_reference": (mutated("metrics", reference=array("<f8", [3], f8(0.0, 0.0, math.nan))), "non-finite"),
+    "nan_in_reference": (mutated("record", reference=array("<f8", [3], f8(0.0, 0.0, math.nan))), "non-finite"),
     "nan_in_endpoints": (mutated("telemetry", endpoints=array("<f8", [1, 2], f8(0.0, math.nan))), "non-finite"),
     "plan_v_outside": (mutated("best_last", plan=array("<f8", [18], np.r_[V_MAX + 1e-6, PLAN[1:]].tobytes())),
                        "outside"),
@@ -300,8 +300,8 @@ MALFORMED = {
     "control_omega_nan": (mutated("control", omega=math.nan), "omega"),
     "control_v_as_int": (mutated("control", v=1), "v:"),
     "state_negative_time": (mutated("state", t=-0.1), "t:"),
-    "metrics_negative_error": (mutated("metrics", e_F=-1e-3), "e_F"),
-    "metrics_fallback_2": (mutated("metrics", fallback=array("<i8", [3], np.array([0, 2, 0]).tobytes())),
+    "metrics_negative_error": (mutated("record", e_F=-1e-3), "e_F"),
+    "metrics_fallback_2": (mutated("record", fallback=array("<i8", [3], np.array([0, 2, 0]).tobytes())),
                            "fallback: a value above 1"),
     "telemetry_neighbour_7": (mutated("telemetry", neighbours=array("<i8", [2], np.array([0, 7]).tobytes())),
                               "neighbours"),
@@ -322,14 +322,14 @@ MALFORMED = {
     "predictions_not_the_horizon": (mutated("control", predictions=array("<f8", [2, 9, 2], bytes(288))), "shape"),
     "predictions_inf": (mutated("control", predictions=array("<f8", [2, 10, 2], f8(math.inf, *[0.0] * 39))),
                         "non-finite"),
-    "closed_loop_cost_negative": (mutated("metrics", closed_loop_cost=-0.1), "closed_loop_cost"),
-    "closed_loop_cost_nan": (mutated("metrics", closed_loop_cost=math.nan), "closed_loop_cost"),
-    "gap_negative": (mutated("metrics", nash_gap=-1e-9), "nash_gap"),
-    "gap_inf": (mutated("metrics", optimality_gap=math.inf), "optimality_gap"),
+    "closed_loop_cost_negative": (mutated("record", closed_loop_cost=-0.1), "closed_loop_cost"),
+    "closed_loop_cost_nan": (mutated("record", closed_loop_cost=math.nan), "closed_loop_cost"),
+    "gap_negative": (mutated("record", nash_gap=-1e-9), "nash_gap"),
+    "gap_inf": (mutated("record", optimality_gap=math.inf), "optimality_gap"),
     "grad_norm_negative": (mutated("telemetry", grad_norm=-1.0), "grad_norm"),
     "spread_inf": (mutated("telemetry", spread=array("<f8", [3], f8(0.0, math.inf, 0.0))), "non-finite"),
-    "prediction_error_not_per_link": (mutated("metrics", prediction_error=array("<f8", [3], bytes(24))), "shape"),
-    "prediction_error_negative": (mutated("metrics", prediction_error=array("<f8", [6], f8(0, 0, -1e-3, 0, 0, 0))),
+    "prediction_error_not_per_link": (mutated("record", prediction_error=array("<f8", [3], bytes(24))), "shape"),
+    "prediction_error_negative": (mutated("record", prediction_error=array("<f8", [6], f8(0, 0, -1e-3, 0, 0, 0))),
                                   "negative"),
     "oversize": (mutated("best_last", pose=array("<f8", [3], bytes(MAX_MESSAGE_BYTES))), "exceeds"),
     "ext_type": (mutated("best_last", cost=msgpack.ExtType(5, b"x")), "max_ext_len"),

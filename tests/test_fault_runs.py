@@ -124,7 +124,8 @@ def survivors_error(out, sc, alive):
 def test_killed_agent_is_survived_and_reported(tmp_path):
     """Robots 0 and 2 keep their formation once robot 1's agent is killed: bound 2x the
     survivors' error in the in-process run of the same kill, plus 0.1 mm (the agent may
-    die a moment later in the distributed run)."""
+    die a moment later in the distributed run). Robot 1 runs on the fallback from the kill
+    on, as in-process, or from one tick later if its control of the kill's tick got out."""
     args = ["paper_tuned", "--duration", "8", "--kill", "1@2"]
     out = tmp_path / "k"
     code, _, err = run_to_end(*args, "--quiet", "--out", out)
@@ -133,7 +134,8 @@ def test_killed_agent_is_survived_and_reported(tmp_path):
     s = json.loads((out / "summary.json").read_text())
     events = [(e["robot"], e["event"]) for e in s["agent_events"]]
     assert (1, "killed") in events and (1, "lost") in events
-    assert s["ticks"] == 80 and s["fallback_ticks"] >= 55
+    same_kill = summary_of(tmp_path, "i")["fallback_ticks"]
+    assert s["ticks"] == 80 and same_kill - 1 <= s["fallback_ticks"] <= same_kill
     sc = scenario.load("paper_tuned", {"duration": 8.0})
     bound = 2 * survivors_error(tmp_path / "i", sc, (0, 2))[40:].max() + 1e-4
     assert survivors_error(out, sc, (0, 2))[40:].max() < bound
@@ -184,7 +186,11 @@ def test_realtime_keeps_the_wall_clock_with_the_paper_swarm(tmp_path):
 
 
 def test_realtime_with_an_impossible_swarm_counts_misses_and_falls_back(tmp_path):
+    """Realtime mode keeps the wall clock, so what it counts is the machine's: here a swarm
+    of 100,000 particles, whose single generation takes far longer (27 ms on this machine)
+    than the 1 ms tick (--speed 100) on any machine, so every control misses its tick and
+    every tick runs on the fallback."""
     csv, s = distributed(tmp_path, "rt", "--duration", "2", "--mode", "realtime", "--particles", "100000",
-                         "--speed", "4")
-    assert s["ticks"] == 20 and s["deadline_misses"] > 10 and s["fallback_ticks"] == s["deadline_misses"]
-    assert s["wall_time_s"] >= 19 * 0.1 / 4  # the plant kept the (4x) wall clock, waiting for no one
+                         "--speed", "100")
+    assert s["ticks"] == 20 and s["deadline_misses"] == 20 * 3 and s["fallback_ticks"] == s["deadline_misses"]
+    assert s["wall_time_s"] >= 19 * 0.1 / 100  # the plant kept the (100x) wall clock, waiting for no one

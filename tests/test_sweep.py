@@ -100,3 +100,44 @@ def test_bad_flags_and_grid_values_exit_2_naming_them(argv, named, tmp_path, cap
     assert status == 2
     assert named in capsys.readouterr().err
     assert not (tmp_path / "runs.csv").exists()
+
+
+def test_welch_difference_by_hand():
+    """a = 1..4, b = 2, 4, 6, 8: means 2.5 and 5, variances 5/3 and 20/3, so the standard
+    error is sqrt(5/12 + 5/3) = 1.4434, the Welch-Satterthwaite degrees of freedom
+    (25/12)^2 / ((5/12)^2 / 3 + (5/3)^2 / 3) = 4.4118, t = 2.5 / 1.4434 = 1.7321; with the
+    same spreads 7 seeds a side make the difference significant (6 do not)."""
+    import math
+
+    from scipy.stats import t, ttest_ind
+
+    from bench.compare import seeds_needed, welch
+    d = welch([1, 2, 3, 4], [2, 4, 6, 8])
+    se, dof = math.sqrt(5 / 12 + 5 / 3), (25 / 12) ** 2 / ((5 / 12) ** 2 / 3 + (5 / 3) ** 2 / 3)
+    assert (d.mean_a, d.mean_b, d.difference) == (2.5, 5.0, -2.5)
+    assert math.isclose(dof, 4.4118, rel_tol=1e-4) and math.isclose(2.5 / se, 1.7321, rel_tol=1e-4)
+    assert math.isclose(d.ci95, t.ppf(0.975, dof) * se, rel_tol=1e-12)
+    assert math.isclose(d.p, 2 * t.sf(2.5 / se, dof), rel_tol=1e-12)
+    assert math.isclose(d.p, ttest_ind([1, 2, 3, 4], [2, 4, 6, 8], equal_var=False).pvalue, rel_tol=1e-9)
+    assert not d.significant and d.seeds_needed == 7
+    assert seeds_needed(5 / 3, 20 / 3, 2.5) == 7 and seeds_needed(1.0, 1.0, 0.0) is None
+
+
+def test_compare_reads_a_sweep_and_names_a_bad_baseline(tmp_path, capsys):
+    import csv
+
+    from bench import compare
+    with open(tmp_path / "runs.csv", "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["drop", "seed", "status", "e_T", "e_F", "closed_loop_cost", "wall_s", "run_dir", "error"])
+        for drop, values in (("0", [1.0, 1.1, 0.9]), ("0.3", [2.0, 2.2, 1.8]), ("0.6", [1.05, 0.95, 1.0])):
+            for seed, v in enumerate(values):
+                w.writerow([drop, seed, "ok", v, v, v, 1.0, "", ""])
+    assert compare.main([str(tmp_path), "--baseline", "drop=0.0", "--figures", "e_F"]) == 0
+    rows = {r["cell"]: r for r in csv.DictReader(open(tmp_path / "compare.csv"))}
+    assert set(rows) == {"drop=0.3", "drop=0.6"} and float(rows["drop=0.3"]["difference"]) == pytest.approx(1.0)
+    assert float(rows["drop=0.3"]["p"]) < 0.05 < float(rows["drop=0.6"]["p"])
+    assert "| drop=0.3 | e_F | 1 | 2 | +1 ± " in (tmp_path / "compare.md").read_text()
+    assert compare.main([str(tmp_path), "--baseline", "drop=0.9"]) == 2
+    assert "no such value of drop" in capsys.readouterr().err
+    assert compare.main([str(tmp_path), "--baseline", "delay=0"]) == 2

@@ -19,10 +19,10 @@ from rerun.chunk import RrdReader
 
 from broker_free_sim import scenario
 from broker_free_sim.model import rollout
-from broker_free_sim.messages import Best, Control, Metrics, State, Telemetry
+from broker_free_sim.messages import Best, Control, TickRecord, State, Telemetry
 from runtime.inprocess import InProcessRun, run_inprocess
 from viz import plots
-from viz.recording import Recorder
+from viz.recorder import Recorder
 
 ROOT = Path(__file__).resolve().parent.parent
 SHORT = {"duration": 2.0, "swarm.particles": 20, "swarm.generations": 10}
@@ -32,13 +32,13 @@ def short_scenario():
     return scenario.load(None, SHORT)
 
 
-def record(sc, k: int, poses, e_t: float = 0.0, e_f: float = 0.0) -> Metrics:
+def record(sc, k: int, poses, e_t: float = 0.0, e_f: float = 0.0) -> TickRecord:
     """A plant record of tick k with the given poses (inputs zero, no fallback)."""
     m = sc.robots
     links = sum(len(nb) for nb in sc.neighbours)
-    return Metrics(k, k * sc.dt, e_t, e_f, 0.0, np.zeros(links), np.nan, np.nan, np.nan, np.nan, np.nan,
+    return TickRecord(k, k * sc.dt, e_t, e_f, 0.0, np.zeros(links), np.nan, np.nan, np.nan, np.nan, np.nan,
                    np.zeros((0, 3), np.int64), np.zeros(m), np.zeros(3),
-                   np.asarray(poses, float), np.zeros((m, 2)), np.zeros(m, np.int64))
+                   np.asarray(poses, float), np.zeros((m, 2)), np.zeros((m, 2)), np.zeros(m, np.int64))
 
 
 @pytest.fixture(scope="module")
@@ -83,7 +83,7 @@ def value_at(chunks, tick: int, column: str):
 
 
 def replay(sc, messages, path: Path, ticks: int, **kw) -> Recorder:
-    """A Recorder fed the messages of the first `ticks` ticks (up to that tick's Metrics)."""
+    """A Recorder fed the messages of the first `ticks` ticks (up to that tick's TickRecord)."""
     rec = Recorder(sc, path, "replay", **kw)
     for msg in messages:
         if msg.tick >= ticks:
@@ -125,7 +125,7 @@ def test_recording_holds_both_views_series_and_a_row_per_tick(recorded):
 def test_formation_frame_holds_positions_relative_to_the_reference(recorded):
     sc, path, messages = recorded
     series = temporal(path)
-    records = {msg.tick: msg for msg in messages if type(msg) is Metrics}
+    records = {msg.tick: msg for msg in messages if type(msg) is TickRecord}
     k = 9
     ref = records[k].reference[:2]
     (origin,) = value_at(series["/frame/robots/1"], k, "Arrows2D:origins")
@@ -147,7 +147,7 @@ def test_formation_frame_holds_positions_relative_to_the_reference(recorded):
 def test_world_rows_hold_trails_headings_and_rolled_out_plans(recorded):
     sc, path, messages = recorded
     series = temporal(path)
-    poses = {msg.tick: msg.poses for msg in messages if type(msg) is Metrics}
+    poses = {msg.tick: msg.poses for msg in messages if type(msg) is TickRecord}
     k = 7
     (trail,) = value_at(series["/world/robots/2"], k, "LineStrips2D:strips")
     assert np.allclose(trail, [poses[t][2, :2] for t in range(k + 1)], atol=1e-6)  # float32 in the file
@@ -234,7 +234,7 @@ def test_recording_has_static_reference_text_log_and_blueprint(recorded):
 
 
 def _messages_after(recorded, t):
-    return [msg for msg in recorded[2] if type(msg) is Metrics and msg.t >= t]
+    return [msg for msg in recorded[2] if type(msg) is TickRecord and msg.t >= t]
 
 
 def blueprint_properties(path: Path) -> dict:
@@ -303,7 +303,7 @@ from pathlib import Path
 import numpy as np
 from broker_free_sim import scenario
 from tests.test_viz import record
-from viz.recording import Recorder
+from viz.recorder import Recorder
 sc = scenario.load(None, {"duration": 2.0})
 rec = Recorder(sc, Path(sys.argv[1]), "killed", flush_ticks=5)
 for k in range(12):  # flushes after ticks 4 and 9
@@ -404,3 +404,23 @@ def test_compare_draws_each_runs_errors_and_refuses_bad_input(tmp_path, capsys):
         with pytest.raises(SystemExit) as e:
             plots.main(argv)
         assert e.value.code == 2 and reason in capsys.readouterr().err, argv
+
+
+def test_a_recording_with_bodies_obstacles_and_disturbances_shows_them(tmp_path):
+    """corridor's walls and bodies, a collision logged as a warning (no avoidance), the
+    safety view; with measurement noise and an input delay the told poses beside the true
+    ones and the inputs applied beside those commanded."""
+    sc = scenario.load("corridor", {"duration": 2.0, "swarm.particles": 10, "swarm.generations": 5,
+                                    "robots.initial": "poses", "robots.initial_poses": [[2.0, 0.3, 0.0], [1.0, 0.0, 0.0],
+                                                                                        [1.0, -0.3, 0.0]],
+                                    "safety.avoid": False, "plant.measurement_noise": [0.01, 0.0],
+                                    "plant.input_delay": 1})
+    run_inprocess(sc, tmp_path, quiet=True, record=tmp_path / "run.rrd", plots=False)
+    series = temporal(tmp_path / "run.rrd")
+    for entity in ("/metrics/min_separation", "/metrics/min_clearance", "/metrics/safety_distance", "/world/measured/0",
+                   "/robots/1/v_applied", "/robots/1/v_commanded", "/frame/obstacles/segments"):
+        assert entity in series, entity
+    views = final_views(tmp_path / "run.rrd")
+    assert "safety [m]" in views and "inputs applied and commanded" in views
+    texts = [str(v) for ch in series["/log"] for v in ch.to_record_batch().column("TextLog:text").to_pylist()]
+    assert any("collision at tick 0: robot 0 and obstacle" in t for t in texts)  # robot 0 starts in the wall

@@ -30,7 +30,7 @@ DPI = 100  # -> 1200 x 800 pixels
 SNAPSHOT_EVERY = 5.0  # s between drawn formation polygons, as in the paper's Fig. 2
 MARKERS = ("s", "*", "^", "o", "D", "v", "P", "X")  # robot j: paper's squares, stars, triangles, then more
 COLORS = ("tab:blue", "tab:orange", "tab:green", "tab:red", "tab:purple",
-          "tab:brown", "tab:pink", "tab:gray", "tab:olive", "tab:cyan")  # = viz.recording.PALETTE
+          "tab:brown", "tab:pink", "tab:gray", "tab:olive", "tab:cyan")  # = viz.layout.PALETTE
 
 
 class RunDirError(FileNotFoundError):

@@ -1,15 +1,11 @@
-"""Recorder: turns a run's messages into one Rerun `.rrd` file with a default layout that
-shows what the run is about without a click.
+"""Recorder: turns a run's messages into one Rerun `.rrd` file, laid out by viz/layout.py so
+that it shows what the run is about without a click.
 
-Two 2D views: the formation's frame (large: positions relative to the moving reference
-point, so a 0.1 m triangle fills the view: desired slots, robots with headings and labels,
-the actual polygon, plans, short trails, swarm end points) and the world (reference path,
-robots, trails, plans; bounds that hold the path and every start pose). Time series on a
-scale where the steady state shows: costs, spreads and gaps as log10 series (they span
-decades); e_T and e_F linear, their axis fitted to the data after the first second when
-the file is closed; message counters as cumulative per-link totals, in a view present
-only when the run has faults or a counter moved. Timelines: `sim_time`, `tick` and, per
-generation, `generation`; no wall clock.
+What is drawn: in the formation's frame, the desired slots, robots with headings and
+labels, the actual polygon, plans, short trails, swarm end points, the obstacles; in the
+world, the reference path, robots, trails, plans and obstacles; time series of the
+errors, costs, spreads, gaps, safety, timing and link load. Timelines: `sim_time`,
+`tick` and, per generation, `generation`; no wall clock.
 
 Rows are buffered and sent with `send_columns` every `flush_ticks` ticks and at close,
 one call per entity and flush (Rerun's cost is per call: one `log` per entity and tick
@@ -35,18 +31,18 @@ import pyarrow as pa
 import rerun as rr
 import rerun.blueprint as rrb
 
-from broker_free_sim.messages import LINK_COUNTS, Best, Control, Metrics, State, Telemetry
+from broker_free_sim.messages import LINK_COUNTS, Best, Control, TickRecord, State, Telemetry
 from broker_free_sim.model import rollout
 from broker_free_sim.scenario import Scenario
+from viz.layout import COUNTERS, blueprint, lighter, links, robot_colors, slot_spacing
 
 APPLICATION_ID = "formation-mpc"
 POSE_HISTORY = 64  # ticks of poses kept for controls that arrive after a later state
 FRAME_TRAIL = 20  # ticks of trail in the formation's frame: short, it shows the relative motion
-COUNTERS = ("dropped", "overflow", "missed")  # anomalies, summed per link over the run
 assert set(COUNTERS) <= set(LINK_COUNTS)
 # Rerun's 2D view draws y downwards (rerun #1387): a static mirror on each subtree of the two
 # views shows the plane the usual way up. Data stay in metres; bounds are in the mirrored frame.
-WORLD_TREES = ("reference", "robots", "formation", "plans", "swarm", "obstacles")
+WORLD_TREES = ("reference", "robots", "formation", "plans", "swarm", "obstacles", "measured")
 FRAME_TREES = ("slots", "robots", "polygon", "plans", "swarm", "reference", "obstacles")
 Y_UP = rr.Transform3D(scale=[1.0, -1.0, 1.0])
 # Descriptors and batch types for building columns directly: 3-4x cheaper than `Archetype.columns()`.
@@ -54,106 +50,6 @@ SCALARS = rr.Scalars.descriptor_scalars()
 POSITIONS, STRIPS = rr.Points2D.descriptor_positions(), rr.LineStrips2D.descriptor_strips()
 ORIGINS, VECTORS = rr.Arrows2D.descriptor_origins(), rr.Arrows2D.descriptor_vectors()
 STRIP_TYPE = rr.components.LineStrip2DBatch(np.zeros((1, 1, 2))).as_arrow_array().type
-PALETTE = np.array([[31, 119, 180], [255, 127, 14], [44, 160, 44], [214, 39, 40], [148, 103, 189],
-                    [140, 86, 75], [227, 119, 194], [127, 127, 127], [188, 189, 34], [23, 190, 207]],
-                   dtype=np.uint8)  # matplotlib's tab10, so the PNGs and the viewer agree
-
-
-def robot_colors(m: int) -> np.ndarray:
-    """(m, 3) uint8 colours, robot j gets tab10[j mod 10]."""
-    return PALETTE[np.arange(m) % len(PALETTE)]
-
-
-def lighter(color, f: float = 0.55) -> np.ndarray:
-    """A colour blended towards white: robot j's second series."""
-    c = np.asarray(color, float)
-    return (c + f * (255 - c)).astype(np.uint8)
-
-
-def links(scenario: Scenario) -> list[tuple[int, int]]:
-    """Directed links i -> j (i a neighbour of j), in a stable order."""
-    return [(i, j) for j, nb in enumerate(scenario.neighbours) for i in nb]
-
-
-# ---------------------------------------------------------------- layout
-
-
-def world_bounds(scenario: Scenario) -> tuple[list[float], list[float]]:
-    """x and y ranges holding the whole reference path and every start pose, padded."""
-    t = np.linspace(0.0, scenario.duration, 2000)
-    pts = np.vstack([scenario.reference.poses(t)[:, :2], np.asarray(scenario.initial_poses)[:, :2]])
-    lo, hi = pts.min(axis=0), pts.max(axis=0)
-    pad = 0.08 * max(hi - lo) + formation_radius(scenario)
-    return [lo[0] - pad, hi[0] + pad], [lo[1] - pad, hi[1] + pad]
-
-
-def formation_radius(scenario: Scenario) -> float:
-    return float(np.linalg.norm(np.asarray(scenario.offsets), axis=1).max(initial=0.0)) or 0.05
-
-
-def slot_spacing(scenario: Scenario) -> float:
-    """The smallest distance between two slots (the formation's radius for one robot)."""
-    p = np.asarray(scenario.offsets, float)
-    d = np.linalg.norm(p[:, None] - p[None], axis=-1)[~np.eye(len(p), dtype=bool)]
-    return float(d.min()) if d.size and d.min() > 0 else formation_radius(scenario)
-
-
-def frame_half_width(scenario: Scenario) -> float:
-    """Half the formation view's width: the formation and the robots' start offsets from
-    their slots, with a margin."""
-    start = scenario.reference.poses(0.0)[:2]
-    off_slot = np.linalg.norm(np.asarray(scenario.initial_poses)[:, :2] - (start + scenario.offsets), axis=1)
-    return 1.3 * (formation_radius(scenario) + float(off_slot.max(initial=0.0)))
-
-
-def _mirrored(x_range, y_range) -> rrb.VisualBounds2D:
-    """Bounds of a view whose subtrees carry the y mirror: y negated."""
-    return rrb.VisualBounds2D(x_range=list(x_range), y_range=[-y_range[1], -y_range[0]])
-
-
-def blueprint(scenario: Scenario, error_range, counters: list[str]) -> rrb.Blueprint:
-    """The layout, from what the data showed (Recorder.final_blueprint): e_T/e_F's axis
-    range (None: fitted by the viewer), and the counter entities to plot (a messages view
-    if there are any)."""
-    m = scenario.robots
-    half = frame_half_width(scenario)
-
-    def series(name, contents, **kw):
-        legend = rrb.PlotLegend(corner="RightTop", visible=not isinstance(contents, list) or len(contents) <= 8)
-        return rrb.TimeSeriesView(name=name, origin="/", contents=contents, plot_legend=legend, **kw)
-
-    frame = rrb.Spatial2DView(name="formation (frame of the reference point)", origin="frame",
-                              visual_bounds=_mirrored([-half, half], [-half, half]))
-    world = rrb.Spatial2DView(name="world", origin="world", visual_bounds=_mirrored(*world_bounds(scenario)))
-    log = rrb.TextLogView(name="log", origin="log")
-    errors = series("errors [m]", ["metrics/e_T", "metrics/e_F"],
-                    **({"axis_y": rrb.ScalarAxis(range=error_range, zoom_lock=False)} if error_range else {}))
-    team = [errors, *([series("safety [m]", ["metrics/min_separation", "metrics/safety_distance",
-                                              "metrics/min_clearance"])] if scenario.safety.measured else []),
-            series("slot errors [m]", "metrics/slot_error/**"),
-            series("log10 closed-loop cost", ["metrics/log10_closed_loop_cost"]),
-            series("prediction error [m]", ["metrics/prediction_error"])]
-    if scenario.gap_every:
-        team.append(series("log10 gaps [%]", "metrics/gaps/**"))
-    swarms = [series("log10 cost", [f"robots/{j}/log10_cost" for j in range(m)]),
-              series("generations per tick", [f"robots/{j}/generations" for j in range(m)]),
-              series("log10 spread", [f"robots/{j}/log10_spread" for j in range(m)]),
-              series("log10 best cost per generation", [f"swarm/{j}/log10_best_cost" for j in range(m)]),
-              series("log10 spread per generation", [f"swarm/{j}/log10_spread" for j in range(m)])]
-    timing = series("time per control step [ms]", [f"robots/{j}/{name}" for j in range(m)
-                                                   for name in ("compute_ms", "wait_ms")])
-    load = series("link load [kbit/s]", [f"links/{i}-{j}/kbit_s" for i, j in links(scenario)])
-    right = [rrb.Tabs(*team, name="team"), rrb.Tabs(*swarms, name="robots"), rrb.Tabs(timing, load, name="timing")]
-    if counters:  # one tab per counter that moved; more than 8 series: names on hover, no legend
-        right.append(rrb.Tabs(*(series(f"{c} (cumulative, per link)", [p for p in counters if p.endswith(f"/{c}")])
-                                for c in COUNTERS + ("rejected",) if any(p.endswith(f"/{c}") for p in counters)),
-                              name="messages"))
-    return rrb.Blueprint(
-        rrb.Horizontal(rrb.Vertical(frame, world, log, row_shares=[5, 2.6, 3.4]), rrb.Vertical(*right),
-                       column_shares=[3, 2]),
-        rrb.TimePanel(timeline="sim_time", state="collapsed", play_state="following"),  # opens on the final state
-        collapse_panels=True)  # blueprint and selection panels collapsed
-
 
 # ---------------------------------------------------------------- columns
 
@@ -210,7 +106,7 @@ class Recorder:
         self.rec.send_recording_name(f"{scenario.name} {run_id}")
 
         self.handlers = {State: self._on_state, Best: self._on_best, Control: self._on_control,
-                         Telemetry: self._on_telemetry, Metrics: self._on_metrics}
+                         Telemetry: self._on_telemetry, TickRecord: self._on_record}
         self.time_tick: int | None = None  # the tick the stream's clock is set to
         self.last_tick = 0
         self.next_flush = self.flush_ticks  # flush once the ticks before this one are complete
@@ -220,6 +116,8 @@ class Recorder:
         # controls can overtake the plant's states on the way to the logger
         self.pending: list[dict[int, Control]] = [{} for _ in range(m)]
         self.pose_at: list[dict[int, np.ndarray]] = [{} for _ in range(m)]  # recent poses by tick
+        self.plan_pose_at: list[dict[int, np.ndarray]] = [{} for _ in range(m)]  # told poses (measurement noise)
+        self.told_apart = any(scenario.plant.measurement_noise)  # the agents are told other poses than the truth
         self.trail_len = scenario.recording.trail
         self.frame_trail_len = min(self.trail_len, FRAME_TRAIL)
         self.trail = np.empty((max(2 * self.trail_len, 1), m, 2))  # world positions, and the reference's
@@ -243,7 +141,7 @@ class Recorder:
 
     # -- public interface -------------------------------------------------------
     def log_message(self, msg) -> None:
-        """Log any run message (State, Best, Control, Telemetry, Metrics); a no-op once closed."""
+        """Log any run message (State, Best, Control, Telemetry, TickRecord); a no-op once closed."""
         if self.closed:
             return
         handler = self.handlers.get(type(msg))
@@ -299,7 +197,14 @@ class Recorder:
 
     # -- message handlers -------------------------------------------------------
     def _on_state(self, s: State) -> None:
-        self._set_pose(s.robot, s.tick, s.pose)
+        """A robot's pose as it is told: with measurement noise not the truth (the tick
+        record brings that), drawn beside it; its plan starts from it."""
+        if self.told_apart:
+            self._set_time(s.tick)
+            self.rec.log(f"world/measured/{s.robot}", rr.Points2D([s.pose[:2]]))
+            self._set_pose_for_plans(s.robot, s.tick, s.pose)
+        else:
+            self._set_pose(s.robot, s.tick, s.pose)
         self._see(s.tick)
 
     def _on_best(self, b: Best) -> None:
@@ -309,11 +214,11 @@ class Recorder:
 
     def _on_control(self, c: Control) -> None:
         self.scalar_rows[f"robots/{c.robot}/log10_cost"].append((c.tick, _log10(c.cost)))
-        pose = self.pose_at[c.robot].get(c.tick)
+        pose = (self.plan_pose_at if self.told_apart else self.pose_at)[c.robot].get(c.tick)
         if pose is not None:
             self._add_plan(c, pose)
         else:
-            self.pending[c.robot][c.tick] = c  # its State (or Metrics) has not come yet
+            self.pending[c.robot][c.tick] = c  # its State (or TickRecord) has not come yet
         self._see(c.tick)
 
     def _on_telemetry(self, t: Telemetry) -> None:
@@ -345,7 +250,7 @@ class Recorder:
             self.rec.log(f"frame/swarm/{j}", rr.Points2D.from_fields(positions=ends - ref_end))
         self._see(k)
 
-    def _on_metrics(self, mt: Metrics) -> None:
+    def _on_record(self, mt: TickRecord) -> None:
         k = mt.tick
         for j in range(self.m):
             self._set_pose(j, k, mt.poses[j])
@@ -369,12 +274,18 @@ class Recorder:
             self.errors_after_1s = max(self.errors_after_1s, mt.e_T, mt.e_F)
         if self.scenario.safety.measured:
             self._on_safety(k, mt, ref)
+        d = self.scenario.plant
+        if d.input_delay or d.rate_limit is not None:  # what the plant applied beside what was asked for
+            for j in range(self.m):
+                for n, name in enumerate(("v", "omega")):
+                    rows[f"robots/{j}/{name}_applied"].append((k, float(mt.inputs[j, n])))
+                    rows[f"robots/{j}/{name}_commanded"].append((k, float(mt.commanded[j, n])))
         self._see(k)
         if k + 1 >= self.next_flush:  # the metrics close a tick: ticks < k + 1 are complete
             self.flush()
             self.next_flush = k + 1 + self.flush_ticks
 
-    def _on_safety(self, k: int, mt: Metrics, ref: np.ndarray) -> None:
+    def _on_safety(self, k: int, mt: TickRecord, ref: np.ndarray) -> None:
         """The safety series, each collision as a warning, the obstacles in the formation's frame."""
         rows = self.scalar_rows
         rows["metrics/safety_distance"].append((k, self.scenario.safety.min_separation))
@@ -452,6 +363,12 @@ class Recorder:
                       f"robots/{j}/generations": (c, f"robot {j}", 1.5),
                       f"robots/{j}/wait_ms": ([lighter(colors[j])], f"robot {j} wait", 1.0),
                       f"robots/{j}/rejected": (c, f"robot {j} rejected", 1.5)}
+            for n in ("v", "omega"):
+                styles[f"robots/{j}/{n}_applied"] = (c, f"robot {j} {n} applied", 1.5)
+                styles[f"robots/{j}/{n}_commanded"] = ([lighter(colors[j])], f"robot {j} {n} commanded", 1.0)
+            if self.told_apart:  # the pose it is told, a lighter dot beside the true one
+                rec.log(f"world/measured/{j}", rr.Points2D.from_fields(colors=[lighter(colors[j], 0.5)],
+                                                                       radii=rr.Radius.ui_points(3.0)), static=True)
             for path, (color, name, width) in styles.items():
                 rec.log(path, rr.SeriesLines(colors=color, names=name, widths=width), static=True)
         for i, j in self.links:  # a link in its receiver's colour, lighter for each further sender
@@ -572,13 +489,22 @@ class Recorder:
             self.flush()
             self.next_flush = k + self.flush_ticks
 
+    def _set_pose_for_plans(self, j: int, k: int, pose) -> None:
+        """The pose robot j's plan of tick k starts from (what it was told), apart from the truth."""
+        self.plan_pose_at[j][k] = np.array(pose, dtype=float)
+        if len(self.plan_pose_at[j]) > POSE_HISTORY:
+            del self.plan_pose_at[j][min(self.plan_pose_at[j])]
+        c = self.pending[j].pop(k, None)
+        if c is not None:
+            self._add_plan(c, self.plan_pose_at[j][k])
+
     def _set_pose(self, j: int, k: int, pose) -> None:
         history = self.pose_at[j]
         if k not in history:
             history[k] = np.array(pose, dtype=float)
             if len(history) > POSE_HISTORY:
                 del history[min(history)]
-        c = self.pending[j].pop(k, None)
+        c = None if self.told_apart else self.pending[j].pop(k, None)
         if c is not None:
             self._add_plan(c, history[k])
         if k < self.pose_tick[j]:

@@ -1,0 +1,208 @@
+#!/usr/bin/env python3
+"""Differences between cells of a sweep, with their intervals: is one setting better than
+another beyond the seed noise?
+
+For each cell of a sweep and each chosen figure, against its baseline cell (the same cell
+with the --baseline axes set to the given values): the difference of the means, its 95 %
+interval (Welch: unequal variances, Welch-Satterthwaite degrees of freedom), Welch's
+t-test p-value, and the seeds per cell that would make the difference significant at the
+5 % level if the spreads stayed as observed.
+
+  python bench/compare.py SWEEP_DIR --baseline drop=0 [--figures e_F closed_loop_cost]
+  python bench/sweep.py ... --baseline drop=0          (the same, at the end of the sweep)
+
+Reads SWEEP_DIR/runs.csv; writes SWEEP_DIR/compare.csv and compare.md and prints the table.
+Exit status: 0 done, 2 bad folder, axis or value (named).
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import math
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+DEFAULT_FIGURES = ("e_T", "e_F", "closed_loop_cost")
+MAX_SEEDS = 100_000  # beyond it a difference is reported as "not within reach"
+
+
+class CompareError(ValueError):
+    """A bad folder, baseline or figure: exit status 2, with this message."""
+
+
+@dataclass(frozen=True)
+class Difference:
+    """a - b of two samples' means: the difference, its 95 % interval's half-width, Welch's
+    p-value, and the seeds per sample that would make it significant (None: out of reach,
+    or no difference at all)."""
+
+    mean_a: float
+    mean_b: float
+    difference: float
+    ci95: float
+    p: float
+    seeds_needed: int | None
+    n_a: int
+    n_b: int
+
+    @property
+    def significant(self) -> bool:
+        return self.p < 0.05
+
+
+def welch(a, b) -> Difference:
+    """The difference of the means of a and b (at least 2 values each), Welch's way."""
+    from scipy.stats import t
+    a, b = np.asarray(a, float), np.asarray(b, float)
+    if a.size < 2 or b.size < 2:
+        raise ValueError("welch: need at least 2 values in each sample")
+    va, vb = a.var(ddof=1) / a.size, b.var(ddof=1) / b.size
+    d = float(a.mean() - b.mean())
+    se = math.sqrt(va + vb)
+    if se == 0:
+        return Difference(float(a.mean()), float(b.mean()), d, 0.0, 1.0 if d == 0 else 0.0, None, a.size, b.size)
+    dof = (va + vb) ** 2 / (va ** 2 / (a.size - 1) + vb ** 2 / (b.size - 1))
+    p = float(2 * t.sf(abs(d) / se, dof))
+    return Difference(float(a.mean()), float(b.mean()), d, float(t.ppf(0.975, dof) * se), p,
+                      seeds_needed(a.var(ddof=1), b.var(ddof=1), d), a.size, b.size)
+
+
+def seeds_needed(var_a: float, var_b: float, d: float) -> int | None:
+    """The smallest n (seeds per sample) whose 95 % interval of the difference, at these
+    variances, excludes zero: t(0.975, dof(n)) sqrt((var_a + var_b) / n) < |d|."""
+    from scipy.stats import t
+    if d == 0:
+        return None
+
+    def enough(n: int) -> bool:
+        se2 = (var_a + var_b) / n
+        dof = se2 ** 2 / ((var_a / n) ** 2 / (n - 1) + (var_b / n) ** 2 / (n - 1)) if se2 > 0 else n - 1
+        return t.ppf(0.975, dof) * math.sqrt(se2) < abs(d)
+
+    if enough(2):
+        return 2
+    lo, hi = 2, 4
+    while not enough(hi):
+        lo, hi = hi, 2 * hi
+        if hi > MAX_SEEDS:
+            return None
+    while hi - lo > 1:  # enough(lo) false, enough(hi) true
+        mid = (lo + hi) // 2
+        lo, hi = (lo, mid) if enough(mid) else (mid, hi)
+    return hi
+
+
+# ---------------------------------------------------------------- a sweep's cells
+
+
+def read_runs(folder: Path) -> tuple[list[str], list[dict]]:
+    """The axes and the successful rows of a sweep's runs.csv."""
+    path = Path(folder) / "runs.csv"
+    if not path.is_file():
+        raise CompareError(f"{folder}: no runs.csv (is this the output folder of bench/sweep.py?)")
+    with open(path, newline="") as f:
+        reader = csv.DictReader(f)
+        header = reader.fieldnames or []
+        rows = [r for r in reader if r.get("status") == "ok"]
+    if "seed" not in header:
+        raise CompareError(f"{path}: no seed column")
+    return header[:header.index("seed")], rows
+
+
+def parse_baseline(texts, axes) -> dict[str, str]:
+    out = {}
+    for text in texts:
+        name, eq, value = text.partition("=")
+        if not eq or name not in axes:
+            raise CompareError(f"--baseline {text!r}: expected NAME=VALUE with NAME one of the sweep's axes "
+                               f"({', '.join(axes) or 'none'})")
+        out[name] = value
+    return out
+
+
+def compare(folder: Path, baseline: dict[str, str], figures=DEFAULT_FIGURES) -> list[dict]:
+    """Every cell against its baseline cell, per figure (rows for compare.csv)."""
+    axes, rows = read_runs(folder)
+    missing = [f for f in figures if rows and f not in rows[0]]
+    if missing:
+        raise CompareError(f"{folder}/runs.csv: no figure(s) {', '.join(missing)}")
+    cells: dict[tuple, list[dict]] = {}
+    for r in rows:
+        cells.setdefault(tuple(r[a] for a in axes), []).append(r)
+    spelled = {}  # each baseline value as the sweep wrote it ('0' for '0.0')
+    for name, value in baseline.items():
+        values = sorted({k[axes.index(name)] for k in cells})
+        match = [v for v in values if _equal(value, v)]
+        if not match:
+            raise CompareError(f"--baseline {name}={value}: no such value of {name} in the sweep ({', '.join(values)})")
+        spelled[name] = match[0]
+    out = []
+    for key, runs in cells.items():
+        base_key = tuple(spelled.get(a, v) for a, v in zip(axes, key))
+        if base_key == key or base_key not in cells:
+            continue
+        for fig in figures:
+            a = [float(r[fig]) for r in runs if r[fig] != ""]
+            b = [float(r[fig]) for r in cells[base_key] if r[fig] != ""]
+            if len(a) < 2 or len(b) < 2:
+                continue
+            d = welch(a, b)
+            out.append({"cell": dict(zip(axes, key)), "baseline": dict(zip(axes, base_key)), "figure": fig, "diff": d})
+    return out
+
+
+def _equal(value: str, written: str) -> bool:
+    """A value as given equals one the sweep wrote ('0' and '0.0'; 'inf'; '0.05:0.5')."""
+    try:
+        return [float(x) for x in value.split(":")] == [float(x) for x in written.split(":")]
+    except ValueError:
+        return value == written
+
+
+def write(folder: Path, results: list[dict]) -> str:
+    lines = ["| cell | figure | baseline | cell's mean | difference (95 % interval) | relative | p (Welch) | "
+             "seeds for significance |", "|---|---|---:|---:|---:|---:|---:|---:|"]
+    with open(Path(folder) / "compare.csv", "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["cell", "baseline", "figure", "mean", "baseline_mean", "difference", "ci95", "p", "seeds_needed",
+                    "n", "baseline_n"])
+        for r in results:
+            d, cell = r["diff"], " ".join(f"{k}={v}" for k, v in r["cell"].items())
+            base = " ".join(f"{k}={v}" for k, v in r["baseline"].items())
+            w.writerow([cell, base, r["figure"], repr(d.mean_a), repr(d.mean_b), repr(d.difference), repr(d.ci95),
+                        repr(d.p), d.seeds_needed if d.seeds_needed is not None else "", d.n_a, d.n_b])
+            rel = f"{100 * d.difference / d.mean_b:+.0f} %" if d.mean_b else "-"
+            need = "-" if d.seeds_needed is None else ("significant" if d.significant else str(d.seeds_needed))
+            lines.append(f"| {cell} | {r['figure']} | {d.mean_b:.3g} | {d.mean_a:.3g} | {d.difference:+.3g} ± "
+                         f"{d.ci95:.2g} | {rel} | {d.p:.2g} | {need} |")
+    text = (f"Each cell against its baseline ({', '.join(sorted({b for r in results for b in r['baseline']}))} "
+            "set), per figure: difference of the means with the half-width of its 95 % interval (Welch), "
+            "Welch's p-value, and the seeds per cell that would make it significant at the observed spread.\n\n"
+            + "\n".join(lines) + "\n")
+    (Path(folder) / "compare.md").write_text(text)
+    return text
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("folder", type=Path, help="the output folder of bench/sweep.py (its runs.csv)")
+    p.add_argument("--baseline", action="append", required=True, metavar="NAME=VALUE",
+                   help="an axis and the value of the baseline cell (repeat for several axes)")
+    p.add_argument("--figures", nargs="+", default=list(DEFAULT_FIGURES), metavar="NAME",
+                   help=f"figures to compare (default {' '.join(DEFAULT_FIGURES)})")
+    a = p.parse_args(argv)
+    try:
+        axes, _ = read_runs(a.folder)
+        print(write(a.folder, compare(a.folder, parse_baseline(a.baseline, axes), a.figures)))
+    except CompareError as e:
+        print(f"compare.py: error: {e}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

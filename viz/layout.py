@@ -1,0 +1,123 @@
+"""The recording's layout: the Rerun blueprint a run opens in, and the colours, bounds and
+entity names it is drawn with (viz/recorder.py writes the data).
+
+Two 2D views: the formation's frame (large: positions relative to the moving reference
+point, so a 0.1 m triangle fills the view) and the world (bounds that hold the path and
+every start pose); time series on a scale where the steady state shows (costs, spreads
+and gaps as log10 series; e_T and e_F linear, their axis fitted to the data after the
+first second); message counters as cumulative per-link totals, in a view present only
+when the run has faults or a counter moved. The layout is made once, when the recording
+closes, from what the data showed.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import rerun.blueprint as rrb
+
+from broker_free_sim.scenario import Scenario
+
+COUNTERS = ("dropped", "overflow", "missed")  # anomalies, summed per link over the run
+PALETTE = np.array([[31, 119, 180], [255, 127, 14], [44, 160, 44], [214, 39, 40], [148, 103, 189],
+                    [140, 86, 75], [227, 119, 194], [127, 127, 127], [188, 189, 34], [23, 190, 207]],
+                   dtype=np.uint8)  # matplotlib's tab10, so the PNGs and the viewer agree
+
+
+def robot_colors(m: int) -> np.ndarray:
+    """(m, 3) uint8 colours, robot j gets tab10[j mod 10]."""
+    return PALETTE[np.arange(m) % len(PALETTE)]
+
+
+def lighter(color, f: float = 0.55) -> np.ndarray:
+    """A colour blended towards white: robot j's second series."""
+    c = np.asarray(color, float)
+    return (c + f * (255 - c)).astype(np.uint8)
+
+
+def links(scenario: Scenario) -> list[tuple[int, int]]:
+    """Directed links i -> j (i a neighbour of j), in a stable order."""
+    return [(i, j) for j, nb in enumerate(scenario.neighbours) for i in nb]
+
+
+# ---------------------------------------------------------------- layout
+
+
+def world_bounds(scenario: Scenario) -> tuple[list[float], list[float]]:
+    """x and y ranges holding the whole reference path and every start pose, padded."""
+    t = np.linspace(0.0, scenario.duration, 2000)
+    pts = np.vstack([scenario.reference.poses(t)[:, :2], np.asarray(scenario.initial_poses)[:, :2]])
+    lo, hi = pts.min(axis=0), pts.max(axis=0)
+    pad = 0.08 * max(hi - lo) + formation_radius(scenario)
+    return [lo[0] - pad, hi[0] + pad], [lo[1] - pad, hi[1] + pad]
+
+
+def formation_radius(scenario: Scenario) -> float:
+    return float(np.linalg.norm(np.asarray(scenario.offsets), axis=1).max(initial=0.0)) or 0.05
+
+
+def slot_spacing(scenario: Scenario) -> float:
+    """The smallest distance between two slots (the formation's radius for one robot)."""
+    p = np.asarray(scenario.offsets, float)
+    d = np.linalg.norm(p[:, None] - p[None], axis=-1)[~np.eye(len(p), dtype=bool)]
+    return float(d.min()) if d.size and d.min() > 0 else formation_radius(scenario)
+
+
+def frame_half_width(scenario: Scenario) -> float:
+    """Half the formation view's width: the formation and the robots' start offsets from
+    their slots, with a margin."""
+    start = scenario.reference.poses(0.0)[:2]
+    off_slot = np.linalg.norm(np.asarray(scenario.initial_poses)[:, :2] - (start + scenario.offsets), axis=1)
+    return 1.3 * (formation_radius(scenario) + float(off_slot.max(initial=0.0)))
+
+
+def _mirrored(x_range, y_range) -> rrb.VisualBounds2D:
+    """Bounds of a view whose subtrees carry the y mirror: y negated."""
+    return rrb.VisualBounds2D(x_range=list(x_range), y_range=[-y_range[1], -y_range[0]])
+
+
+def blueprint(scenario: Scenario, error_range, counters: list[str]) -> rrb.Blueprint:
+    """The layout, from what the data showed (Recorder.final_blueprint): e_T/e_F's axis
+    range (None: fitted by the viewer), and the counter entities to plot (a messages view
+    if there are any)."""
+    m = scenario.robots
+    half = frame_half_width(scenario)
+
+    def series(name, contents, **kw):
+        legend = rrb.PlotLegend(corner="RightTop", visible=not isinstance(contents, list) or len(contents) <= 8)
+        return rrb.TimeSeriesView(name=name, origin="/", contents=contents, plot_legend=legend, **kw)
+
+    frame = rrb.Spatial2DView(name="formation (frame of the reference point)", origin="frame",
+                              visual_bounds=_mirrored([-half, half], [-half, half]))
+    world = rrb.Spatial2DView(name="world", origin="world", visual_bounds=_mirrored(*world_bounds(scenario)))
+    log = rrb.TextLogView(name="log", origin="log")
+    errors = series("errors [m]", ["metrics/e_T", "metrics/e_F"],
+                    **({"axis_y": rrb.ScalarAxis(range=error_range, zoom_lock=False)} if error_range else {}))
+    team = [errors, *([series("safety [m]", ["metrics/min_separation", "metrics/safety_distance",
+                                              "metrics/min_clearance"])] if scenario.safety.measured else []),
+            series("slot errors [m]", "metrics/slot_error/**"),
+            series("log10 closed-loop cost", ["metrics/log10_closed_loop_cost"]),
+            series("prediction error [m]", ["metrics/prediction_error"])]
+    d = scenario.plant
+    if d.input_delay or d.rate_limit is not None:
+        team.append(series("inputs applied and commanded", [f"robots/{j}/{n}_{w}" for j in range(m)
+                                                            for n in ("v", "omega") for w in ("applied", "commanded")]))
+    if scenario.gap_every:
+        team.append(series("log10 gaps [%]", "metrics/gaps/**"))
+    swarms = [series("log10 cost", [f"robots/{j}/log10_cost" for j in range(m)]),
+              series("generations per tick", [f"robots/{j}/generations" for j in range(m)]),
+              series("log10 spread", [f"robots/{j}/log10_spread" for j in range(m)]),
+              series("log10 best cost per generation", [f"swarm/{j}/log10_best_cost" for j in range(m)]),
+              series("log10 spread per generation", [f"swarm/{j}/log10_spread" for j in range(m)])]
+    timing = series("time per control step [ms]", [f"robots/{j}/{name}" for j in range(m)
+                                                   for name in ("compute_ms", "wait_ms")])
+    load = series("link load [kbit/s]", [f"links/{i}-{j}/kbit_s" for i, j in links(scenario)])
+    right = [rrb.Tabs(*team, name="team"), rrb.Tabs(*swarms, name="robots"), rrb.Tabs(timing, load, name="timing")]
+    if counters:  # one tab per counter that moved; more than 8 series: names on hover, no legend
+        right.append(rrb.Tabs(*(series(f"{c} (cumulative, per link)", [p for p in counters if p.endswith(f"/{c}")])
+                                for c in COUNTERS + ("rejected",) if any(p.endswith(f"/{c}") for p in counters)),
+                              name="messages"))
+    return rrb.Blueprint(
+        rrb.Horizontal(rrb.Vertical(frame, world, log, row_shares=[5, 2.6, 3.4]), rrb.Vertical(*right),
+                       column_shares=[3, 2]),
+        rrb.TimePanel(timeline="sim_time", state="collapsed", play_state="following"),  # opens on the final state
+        collapse_panels=True)  # blueprint and selection panels collapsed
