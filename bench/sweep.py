@@ -9,9 +9,10 @@ prediction error and the control-step time.
   python bench/sweep.py --grid exchange-every=1,2,5,10,25,100 --runtime distributed
   python bench/sweep.py ring5_tuned --grid particles=20,50,100 --duration 30 --seeds 0 1 2 3 4 5 6 7
 
-A grid axis is any numeric scenario flag of launch.py, by its name: drop, delay, jitter,
-burst (P_ENTER:P_EXIT), exchange-every, particles, generations, ... (see --help of
-launch.py); several --grid axes make their product. Every other scenario flag of
+A grid axis is any numeric or named scenario flag of launch.py, by its name: drop, delay,
+jitter, burst (P_ENTER:P_EXIT), exchange-every, particles, generations, ..., controller,
+first-step, neighbour-seeds, ... (see --help of launch.py); several --grid axes make
+their product. Every other scenario flag of
 launch.py (--duration, --mode, --particles, ...) sets all runs. Every cell x seed is one
 run in OUT/runs/<cell>-seed<s>/ (its metrics.csv, summary.json). OUT (--out, default
 runs/sweep-<timestamp>/) gets:
@@ -69,7 +70,8 @@ FIGURES = ("e_T", "e_F", "closed_loop_cost", "prediction_error", "missed", "step
 UNITS = {"e_T": "m", "e_F": "m", "closed_loop_cost": "", "prediction_error": "m", "missed": "", "step_ms": "ms",
          "rounds": "", "kbit_s": "kbit/s", "generations": "", "min_separation": "m", "min_clearance": "m",
          "collisions": "", "below_s": "s"}
-AXES = {f.name: f for f in cli.FLAGS if f.type in (int, float) and f.const is None and f.field != "seed"}
+AXES = {f.name: f for f in cli.FLAGS
+        if (f.type in (int, float) or f.choices) and f.const is None and f.field != "seed"}
 FIGSIZE, DPI = (16.0, 12.0), 100  # -> 1600 x 1200 pixels
 
 
@@ -89,6 +91,8 @@ class Axis:
 
 
 def format_value(value) -> str:
+    if isinstance(value, str):
+        return value
     return ":".join(f"{v:g}" for v in value) if isinstance(value, tuple) else f"{value:g}"
 
 
@@ -104,6 +108,8 @@ def parse_axis(text: str) -> Axis:
     except ValueError:
         raise argparse.ArgumentTypeError(f"{text!r}: {name} takes {'P:Q pairs' if flag.nargs else flag.type.__name__}"
                                          " values, comma-separated") from None
+    if flag.choices and any(v not in flag.choices for v in parsed):
+        raise argparse.ArgumentTypeError(f"{text!r}: {name} takes {', '.join(flag.choices)}")
     if flag.nargs and any(len(v) != flag.nargs for v in parsed):
         raise argparse.ArgumentTypeError(f"{text!r}: each {name} value is {flag.nargs} numbers joined by ':'")
     return Axis(flag, tuple(dict.fromkeys(parsed)))
@@ -129,7 +135,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="scenario TOML file or a name in scenarios/ (default: paper_tuned, which converges)")
     g = p.add_argument_group("the grid (every cell x seed is one run)")
     g.add_argument("--grid", type=parse_axis, action="append", metavar="NAME=V1,V2,...",
-                   help="an axis: a numeric scenario flag and its values; repeat for a product "
+                   help="an axis: a numeric or named scenario flag and its values; repeat for a product "
                         "(default: drop=0,0.3,0.6,0.9)")
     seeds = g.add_mutually_exclusive_group()
     seeds.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2, 3, 4], metavar="SEED",
@@ -244,6 +250,8 @@ def interval(values) -> tuple[float, float | None]:
         return math.nan, None
     if x.size < 2:
         return float(x.mean()), None
+    if np.all(x == x[0]):  # equal values: no spread (the float sum would leave ~1e-15 of it)
+        return float(x[0]), 0.0
     return float(x.mean()), float(t.ppf(0.975, x.size - 1) * x.std(ddof=1) / math.sqrt(x.size))
 
 
@@ -327,7 +335,10 @@ def write_plot(path: Path, axes, cells, about: str) -> None:
         ax.set_visible(False)
     first, rest = axes[0], axes[1:]
     groups = dict.fromkeys(c["cell"][1:] for c in cells)
-    x_of = (lambda v: v[0]) if first.flag.nargs else (lambda v: v)
+    if first.flag.choices:  # a named setting: its values side by side, in the order given
+        x_of = first.values.index
+    else:
+        x_of = (lambda v: v[0]) if first.flag.nargs else (lambda v: v)
     xs = [x_of(v) for v in first.values]
     for ax, name in zip(panels, names):
         for group in groups:
@@ -337,7 +348,10 @@ def write_plot(path: Path, axes, cells, about: str) -> None:
             ax.errorbar(x, y, yerr=np.nan_to_num(err), marker="o", capsize=3, label=label)
         ax.set_xlabel(first.flag.name + (" (P_ENTER)" if first.flag.nargs else ""))
         ax.set_ylabel(f"{name} [{UNITS[name]}]" if UNITS[name] else name)
-        if min(xs) > 0 and max(xs) / min(xs) >= 10:
+        if first.flag.choices:
+            ax.set_xticks(xs, first.values)
+            ax.set_xlim(-0.5, len(xs) - 0.5)
+        elif min(xs) > 0 and max(xs) / min(xs) >= 10:
             ax.set_xscale("log")
         finite = [c[name][0] for c in cells if c[name][0] > 0]
         if name in ("e_T", "e_F", "closed_loop_cost", "prediction_error", "kbit_s") and finite and max(finite) / min(finite) >= 10:

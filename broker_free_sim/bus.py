@@ -24,7 +24,16 @@ def _segments_match(p, k):
 
 
 class LocalBus:
-    """Synchronous in-memory bus: publish calls every matching subscriber at once."""
+    """Synchronous in-memory bus: publish calls every matching subscriber at once.
+
+    Its interface differs from ZenohBus's (runtime/transport.py) on purpose. Here delivery
+    is pushed: `publish(message)` hands the message object itself to every callback before
+    it returns, with no encoding (nothing untrusted crosses one process), so an in-process
+    run is deterministic by construction. ZenohBus is pulled: `publish(key, bytes)`, and
+    each process takes its inbound bytes as events from its own loop and decodes them
+    (runtime/node.py). What both runtimes share is above the buses: the inbox
+    (broker_free_sim/inbox.py) decides, in simulated time, which message a robot holds.
+    """
 
     def __init__(self):
         self._subs: list[tuple[str, Callable]] = []

@@ -119,6 +119,10 @@ class ZenohBus:
 
     Every put uses congestion control BLOCK: the transport never drops silently; losses
     come from the fault model only. `close()` before the session closes.
+
+    Unlike the in-process LocalBus (broker_free_sim/bus.py), which pushes message objects
+    to callbacks inside publish, this bus carries bytes and is pulled: the owner's loop
+    calls `get` and decodes what it takes (runtime/node.py), so nothing runs behind its back.
     """
 
     def __init__(self, session, run_id: str):

@@ -76,6 +76,25 @@ def test_an_interval_needs_two_runs():
     assert mean == 2.0 and math.isclose(ci, 12.706204736174705 * math.sqrt(2) / math.sqrt(2))
 
 
+def test_equal_values_have_no_spread():
+    assert sweep.interval([54.2, 54.2, 54.2]) == (54.2, 0.0)  # not the float sum's 1e-15
+
+
+def test_a_named_setting_is_an_axis(tmp_path):
+    """--grid first-step=standstill,random: each run gets its value, the two cells differ,
+    and the plot puts them side by side."""
+    out = tmp_path / "s"
+    assert sweep.main(["--grid", "first-step=standstill,random", *TINY, "--out", str(out)]) == 0
+    runs = read_csv(out / "runs.csv")
+    assert [(r["first-step"], int(r["seed"])) for r in runs] == [(v, s) for v in ("standstill", "random") for s in (0, 1, 2)]
+    for r in runs:
+        sc = json.loads((out / "runs" / f"first-step{r['first-step']}-seed{r['seed']}" / "scenario.json").read_text())
+        assert sc["swarm"]["first_step"] == r["first-step"]
+    by = {v: [float(r["e_T"]) for r in runs if r["first-step"] == v] for v in ("standstill", "random")}
+    assert by["standstill"] != by["random"]
+    assert (out / "sweep.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
 def test_a_failed_run_is_a_row_not_an_exception(tmp_path):
     row = sweep.run_point({"dt": -1.0}, "inprocess", str(tmp_path / "r"))
     assert row["status"] == "failed" and "dt" in row["error"]
@@ -87,6 +106,7 @@ def test_a_failed_run_is_a_row_not_an_exception(tmp_path):
     (["--grid", "drop=0,x"], "--grid"),
     (["--grid", "colour=1,2"], "--grid"),
     (["--grid", "burst=0.1"], "--grid"),
+    (["--grid", "first-step=standstill,walk"], "first-step takes standstill, random"),
     (["--grid", "drop=0", "--grid", "drop=1"], "given twice"),
     (["--grid", "drop=0", "--drop", "0.1"], "either as --grid or as a flag"),
     (["--particles", "0"], "(set by --particles)"),
