@@ -12,17 +12,18 @@ at chosen link conditions; and CPSO's optimality and Nash gaps over time.
       it runs at the perfect link only)
 
 Variants: cpso (100x100, the paper's), cpso-30 (30x30), cpso-k10 (exchanging every 10th
-generation: 11 rounds a step, dmpc's), dmpc (10 damped best responses), central-pso,
-central-opt. Per scenario, variant and link condition, the mean and the half-width of
-the 95 % interval over the seeds (Student's t) of: e_T and e_F (means over the second
-half), the closed-loop cost (sum of J_j of the plans followed, mean over the second
-half), smoothness (rms change of v between ticks, over the robots, second half), the
-Nash gap (median after 3 s of the gaps measured every --gap-every ticks; the
-optimality and potential gaps go to the CSV), collisions per run (with bodies or
-obstacles), rounds (bests a robot sends per step), kB a robot sends per step over all its
-links, and the median control-step time. OUT (--out, default runs/controllers-<timestamp>/) gets
-controllers.csv (one row per run), controllers.md (the table), gaps.png (CPSO's gaps over
-time at the perfect link, median over seeds) and each run's folder.
+generation: 11 rounds a step, dmpc's), dmpc (10 damped best responses), gradient (20
+projected gradient steps: the README's example controller), central-pso, central-opt. Per
+scenario, variant and link condition, the mean and the half-width of the 95 % interval
+over the seeds (Student's t) of: e_T and e_F (means over the second half), the closed-loop
+cost (sum of J_j of the plans followed, mean over the second half), smoothness (rms change
+of v between ticks, over the robots, second half), the Nash gap (median after 3 s of the
+gaps measured every --gap-every ticks; the optimality and potential gaps go to the CSV),
+collisions per run (with bodies or obstacles), rounds (bests a robot sends per step), kB a
+robot sends per step over all its links, and the median control-step time. OUT (--out,
+default runs/controllers-<timestamp>/) gets controllers.csv (one row per run),
+controllers.md (the table), gaps.png (CPSO's gaps over time at the perfect link, median
+over seeds) and each run's folder.
 
 Exit status: 0 every run succeeded, 1 some run failed (reported), 2 bad flag, 130 interrupted.
 """
@@ -53,6 +54,7 @@ VARIANTS = {  # name: (label, scenario overrides)
     "cpso-30": ("CPSO 30x30", {"controller": "cpso", "swarm.particles": 30, "swarm.generations": 30}),
     "cpso-k10": ("CPSO, exchange every 10", {"controller": "cpso", "swarm.exchange_every": 10}),
     "dmpc": ("dmpc", {"controller": "dmpc"}),
+    "gradient": ("projected gradient (README's example)", {"controller": "gradient"}),
     "central-pso": ("central-pso", {"controller": "central-pso"}),
     "central-opt": ("central-opt", {"controller": "central-opt"}),
 }
