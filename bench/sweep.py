@@ -462,6 +462,11 @@ def main(argv=None) -> int:
     (out / "runs").mkdir(parents=True, exist_ok=True)
     print(f"{PROG}: {len(points)} runs ({about}), {min(jobs, len(points))} at a time, into {out}",
           file=sys.stderr, flush=True)
+    for cell in dict.fromkeys(pt.cell for pt in points):  # a budget that cuts the rounds asked for
+        warning = cli.budget_warning(scenario_mod.from_dict(sources[next(p for p in points if p.cell == cell)]))
+        if warning:
+            label = ", ".join(a.label(v) for a, v in zip(axes, cell))
+            print(f"{PROG}: warning: {label + ': ' if label else ''}{warning}", file=sys.stderr)
     if args.runtime == "inprocess":
         from runtime.roles import warm_up
         warm_up(sc)  # compile the numba kernels once, here; the workers load them from the cache

@@ -172,6 +172,25 @@ def describe(e: ScenarioError, args=None) -> str:
     return f"{e} (set by --{f.name})" if given else str(e)
 
 
+def budget_warning(sc) -> str | None:
+    """A sentence when the simulated compute budget cuts a robot's rounds below what the
+    scenario asks for (sync mode: the rounds at generation_time each must fit the budget),
+    so that a request for more generations is never cut silently."""
+    from broker_free_sim.timing import Timing  # noqa: PLC0415
+    if sc.network.mode != "sync" or not sc.distributed:
+        return None
+    rounds = Timing(sc).rounds
+    cut = [(j, r) for j, r in enumerate(rounds) if r < sc.rounds]
+    if not cut:
+        return None
+    times = "/".join(f"{t * 1000:g}" for t in sorted(set(sc.network.generation_times(sc.robots))))
+    runs = (f"every robot runs {cut[0][1]}" if len(cut) == sc.robots and len(set(rounds)) == 1
+            else ", ".join(f"robot {j} runs {r}" for j, r in cut))
+    return (f"{REGISTRY[sc.controller].rounds} = {sc.rounds} rounds at {times} ms of simulated compute each do not "
+            f"fit the {sc.network.budget(sc.dt) * 1000:g} ms budget a tick: {runs} "
+            "(--generation-time or --budget changes this)")
+
+
 def default_out_dir(name: str) -> Path:
     """runs/<name>-<timestamp>/, numbered if that exists already."""
     base = Path("runs") / f"{name}-{time.strftime('%Y%m%d-%H%M%S')}"

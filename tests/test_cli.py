@@ -114,3 +114,20 @@ def test_a_controller_that_cannot_run_so_exits_2(tmp_path, capsys, argv, says):
         launch.main([*argv, "--out", str(tmp_path / "out")])
     assert e.value.code == 2 and says in capsys.readouterr().err
     assert not (tmp_path / "out").exists()
+
+
+def test_a_budget_that_cuts_the_rounds_asked_for_is_said():
+    """300 generations at 0.5 ms of simulated compute do not fit a 100 ms tick: 200 run,
+    and the warning says so; what fits, or a wall-clock mode, gives none."""
+    from broker_free_sim.timing import Timing
+    sc = scenario.load("paper_triangle", {"swarm.generations": 300})
+    assert Timing(sc).rounds == (200, 200, 200)
+    assert cli.budget_warning(sc) == ("swarm.generations = 300 rounds at 0.5 ms of simulated compute each do not fit "
+                                      "the 100 ms budget a tick: every robot runs 200 "
+                                      "(--generation-time or --budget changes this)")
+    slow = scenario.load("paper_triangle", {"network.generation_time": [0.0005, 0.002, 0.0005]})
+    assert "robot 1 runs 50 " in cli.budget_warning(slow)
+    assert cli.budget_warning(scenario.load("paper_triangle", {})) is None
+    assert cli.budget_warning(scenario.load("paper_triangle", {"swarm.generations": 300,
+                                                               "network.generation_time": 0.0003})) is None
+    assert cli.budget_warning(scenario.load("paper_triangle", {"swarm.generations": 300, "network.mode": "async"})) is None
