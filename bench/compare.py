@@ -110,6 +110,9 @@ def read_runs(folder: Path) -> tuple[list[str], list[dict]]:
         rows = [r for r in reader if r.get("status") == "ok"]
     if "seed" not in header:
         raise CompareError(f"{path}: no seed column")
+    twice = sorted({h for h in header if header.count(h) > 1})
+    if twice:  # an axis named like a figure (older sweeps: generations): its cells cannot be told
+        raise CompareError(f"{path}: column(s) {', '.join(twice)} given twice")
     return header[:header.index("seed")], rows
 
 

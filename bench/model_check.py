@@ -31,7 +31,7 @@ from broker_free_sim import scenario as scenario_mod  # noqa: E402
 from broker_free_sim.validation import ScenarioError  # noqa: E402
 from runtime import cli  # noqa: E402
 
-COLUMNS = ("e_F", "closed_loop_cost", "prediction_error", "missed", "generations")
+COLUMNS = ("e_F", "closed_loop_cost", "prediction_error", "missed", "generations_run")
 
 
 def main(argv=None) -> int:

@@ -29,7 +29,7 @@ Figures: e_T, e_F, closed_loop_cost, prediction_error (each the mean over the se
 of a run, in m, m, cost units, m), missed (the share of exchange rounds that went on
 without a newer particle from a neighbour, over every link), step_ms (median control-step time), rounds (best
 messages a robot sends per control step: G/K + 1 with K = exchange-every), kbit_s (the
-mean load offered to a link, over the links), generations (run per agent and tick: fewer
+mean load offered to a link, over the links), generations_run (per agent and tick: fewer
 than G where the compute budget stopped the swarm); with bodies or obstacles, the run's
 smallest separation and clearance, its collisions and its time below the safety distance
 (below_s). sweep.md and sweep.png show the figures some run has.
@@ -66,9 +66,9 @@ from runtime import cli  # noqa: E402
 PROG = "sweep.py"
 RUNTIMES = ("inprocess", "distributed")
 FIGURES = ("e_T", "e_F", "closed_loop_cost", "prediction_error", "missed", "step_ms", "rounds", "kbit_s",
-           "generations", "min_separation", "min_clearance", "collisions", "below_s")
+           "generations_run", "min_separation", "min_clearance", "collisions", "below_s")
 UNITS = {"e_T": "m", "e_F": "m", "closed_loop_cost": "", "prediction_error": "m", "missed": "", "step_ms": "ms",
-         "rounds": "", "kbit_s": "kbit/s", "generations": "", "min_separation": "m", "min_clearance": "m",
+         "rounds": "", "kbit_s": "kbit/s", "generations_run": "", "min_separation": "m", "min_clearance": "m",
          "collisions": "", "below_s": "s"}
 AXES = {f.name: f for f in cli.FLAGS
         if (f.type in (int, float) or f.choices) and f.const is None and f.field != "seed"}
@@ -211,7 +211,7 @@ def figures(summary: dict) -> dict:
             "rounds": summary["messages"]["sent"] / (ticks * robots) if ticks else None,
             "kbit_s": _mean([link["kbit_s"] for link in summary["messages"]["links"].values()]),
             "missed": missed_share(summary),
-            "generations": (summary.get("generations") or {}).get("mean"),
+            "generations_run": (summary.get("generations") or {}).get("mean"),
             **safety_figures(summary.get("safety"))}
 
 
@@ -313,7 +313,7 @@ def write_markdown(path: Path, axes, cells, about: str) -> None:
              "Mean ± half-width of the 95 % confidence interval over the seeds (Student's t); failed runs left out. "
              "e_T, e_F, closed_loop_cost, prediction_error: means over the second half of each run; missed: the share "
              "of exchange rounds without a newer particle from a neighbour; step_ms: median control-step time; rounds: "
-             "best messages per robot and control step; kbit_s: the mean load offered to a link; generations: per "
+             "best messages per robot and control step; kbit_s: the mean load offered to a link; generations_run: per "
              "agent and tick" + ("; min_separation, min_clearance: the smallest of the run; collisions: per run; "
                                  "below_s: time below the safety distance" if "collisions" in names else "") + ".", "",
              "| " + " | ".join([a.flag.name for a in axes] + ["runs ok"] + heads) + " |",

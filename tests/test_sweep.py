@@ -76,6 +76,11 @@ def test_an_interval_needs_two_runs():
     assert mean == 2.0 and math.isclose(ci, 12.706204736174705 * math.sqrt(2) / math.sqrt(2))
 
 
+def test_no_axis_is_named_like_a_figure():
+    """runs.csv holds both: a shared name would make the axis unreadable (generations)."""
+    assert not set(sweep.AXES) & set(sweep.FIGURES)
+
+
 def test_equal_values_have_no_spread():
     assert sweep.interval([54.2, 54.2, 54.2]) == (54.2, 0.0)  # not the float sum's 1e-15
 
