@@ -20,8 +20,8 @@ class CPSOAgent(DistributedController):
         super().__init__(scenario, robot)
         sw = scenario.swarm
         # an anytime swarm does not plan for a budget stop: its inertia falls as over all G generations
-        self.inertia = np.array([cpso.inertia(g, sw.generations, sw.inertia_start, sw.inertia_end)
-                                 for g in range(1, sw.generations + 1)])
+        self.inertia = [cpso.inertia(g, sw.generations, sw.inertia_start, sw.inertia_end)
+                        for g in range(1, sw.generations + 1)]  # floats: a numpy scalar costs more to pass
         self.swarm: cpso.SwarmState | None = None
         self._r = np.empty(0)
         self._ref = np.empty((0, 3))
@@ -35,17 +35,20 @@ class CPSOAgent(DistributedController):
         self.swarm = cpso.initial_swarm(seeds, b.lo, b.hi, self.scenario.swarm.particles, self.rng)
         self._r = np.empty((2,) + self.swarm.x.shape)
         self._ref = ref
+        # the kernel's arguments that stay the same objects through the step (the neighbours'
+        # arrays are updated in place), gathered once rather than looked up every generation
+        sw = self.scenario.swarm
+        self._context = (pose, ref, self.offset, self.nb_poses, self.nb_plans, self.nb_shifts, self.nb_offsets,
+                         self.sensed, self.sensed_nb, self.obstacles, self.keep, self.scenario.mpc.prediction_dt,
+                         self.P, self.Q)
+        self._moves = (sw.c1, sw.c2, b.lo, b.hi, b.vmax, self._r)
 
     def round(self, g: int, last: int) -> tuple[float, float]:
         """Generation g: evaluate, update the bests, move (not after the last)."""
-        s, b, sw = self.swarm, self.bounds, self.scenario.swarm
+        s = self.swarm
         self.rng.random(out=self._r)  # r1, r2 per particle and dimension (eq. 3)
-        spread, cost, s.best = cpso.generation(
-            s.x, s.v, s.pbest, s.pbest_cost, s.best, self._pose, self._ref, self.offset,
-            self.nb_poses, self.nb_plans, self.nb_shifts, self.nb_offsets,
-            self.sensed, self.sensed_nb, self.obstacles, self.keep,
-            self.scenario.mpc.prediction_dt, self.P, self.Q, self.inertia[g - 1], sw.c1, sw.c2, b.lo, b.hi, b.vmax,
-            self._r, g < last)
+        spread, cost, s.best = cpso.generation(s.x, s.v, s.pbest, s.pbest_cost, s.best, *self._context,
+                                               self.inertia[g - 1], *self._moves, g < last)
         return cost, spread
 
     def plan_now(self) -> tuple[np.ndarray, float]:

@@ -82,13 +82,14 @@ class InProcessRun:
         """One round time: hand every best of it to its receivers' inboxes (sent now, with its
         size on the wire) and publish it on the bus (the recorder), then give each agent
         what has arrived by then."""
+        sent = {j: self.round_time(best) for j, best in bests.items()}
         for j, best in bests.items():
-            size, sent = wire_size(best), self.round_time(best)
+            size = wire_size(best)
             for r in self.receivers[j]:
                 if self.active[r]:  # a killed agent's process hears nothing
-                    self.inbox[r].offer(best, size, sent)
+                    self.inbox[r].offer(best, size, sent[j])
             self.bus.publish(best)
-        return {j: None if best.final else self.inbox[j].take((best.tick, best.generation), self.round_time(best))
+        return {j: None if best.final else self.inbox[j].take((best.tick, best.generation), sent[j])
                 for j, best in bests.items()}
 
     def tick(self):
