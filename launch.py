@@ -50,6 +50,11 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--make-credentials", type=Path, metavar="DIR",
                    help="write fresh credentials for every role of run --run-id of this scenario into DIR "
                         "(DIR/<role>.json, mode 0600; agent:<j> as agent-<j>.json), then exit")
+    d.add_argument("--plan-hosts", type=Path, metavar="HOSTS.toml",
+                   help="a run over several machines from one hosts file ([[host]] tables: name, address, roles, "
+                        "port; see runtime/hosts.py): make the credentials of run --run-id and write, per host, "
+                        "--out DIR/<host>/ (default DIR: hosts-<run id>) with its roles' credentials and a start.sh "
+                        "that starts them with this scenario and these flags, then exit")
     s = p.add_argument_group("security")
     s.add_argument("--insecure", action="store_true",
                    help="no authentication and no access control: any process that reaches a port can join "
@@ -70,8 +75,14 @@ def main(argv=None) -> int:
         return 2
     if args.make_credentials:
         return make_credentials(parser, args, sc)
+    if args.plan_hosts:
+        from runtime.hosts import plan_main
+        return plan_main(parser, args, sc)
     out = args.out or cli.default_out_dir(sc.name)
     record = None if args.no_record else (args.record or out / "run.rrd")
+    warning = cli.budget_warning(sc)
+    if warning and args.role in (None, "plant"):
+        print(f"launch.py: warning: {warning}", file=sys.stderr)
     if args.insecure and not args.inprocess:
         print("launch.py: warning: --insecure: the run is not authenticated; any process that reaches its ports "
               "can join it and steer a robot", file=sys.stderr)
@@ -88,12 +99,12 @@ def main(argv=None) -> int:
 
 
 def make_credentials(parser, args, sc) -> int:
-    from runtime import credentials
+    from runtime import certificates, credentials
     if not args.run_id:
         parser.error("--make-credentials needs --run-id (the id every role of the run will use)")
     args.make_credentials.mkdir(parents=True, exist_ok=True)
     roles = credentials.roles(sc.robots)
-    for role, c in credentials.make(args.run_id, roles).items():
+    for role, c in certificates.make(args.run_id, roles).items():
         c.save(args.make_credentials / credentials_file(role))
     print(f"launch.py: credentials of run {args.run_id} for {', '.join(roles)} in {args.make_credentials}/ "
           "(mode 0600: copy each role's file to its machine only)")

@@ -88,7 +88,7 @@ def _peer(idx, n, neighbours, endpoints, rounds, run_id, results, pingpong, cred
 def measure(peers: int, rounds: int, graph: str = "complete", pingpong: bool = False, insecure: bool = False) -> float:
     """Seconds per lockstep round (mean over peers), or the one-way latency with pingpong;
     authenticated as a run is (mutual TLS, access control) unless `insecure`."""
-    from runtime import credentials
+    from runtime import certificates
     from broker_free_sim.formation import graph_neighbours
     from runtime.launcher import free_ports
     from runtime.transport import configure_zenoh_runtime
@@ -101,7 +101,7 @@ def measure(peers: int, rounds: int, graph: str = "complete", pingpong: bool = F
     ctx = mp.get_context("spawn")
     results = ctx.Queue()
     run_id = f"lockstep{time.monotonic_ns() % 10**8}"
-    creds = {} if insecure else credentials.make(run_id, [f"agent:{i}" for i in range(n)])
+    creds = {} if insecure else certificates.make(run_id, [f"agent:{i}" for i in range(n)])
     procs = [ctx.Process(target=_peer, args=(i, n, nbrs[i], endpoints, rounds, run_id, results, pingpong,
                                              creds.get(f"agent:{i}")))
              for i in range(n)]

@@ -15,6 +15,7 @@ not waited for, nor, for the rest of the tick, one whose wait timed out.
 
 from __future__ import annotations
 
+import logging
 import math
 import time
 
@@ -26,11 +27,15 @@ from broker_free_sim.timing import Timing
 from runtime.memory import peak_rss_mb
 from runtime.node import MAX_WAIT_S, Liveliness, Message, Node
 
+log = logging.getLogger("formation-mpc")
+
 
 class AgentProcess:
-    def __init__(self, node: Node, robot: int):
+    def __init__(self, node: Node, robot: int, plant_timeout: float = 30.0):
+        """plant_timeout: how long a plant lost mid-run is waited for before the agent ends."""
         sc = node.scenario
         self.node, self.robot = node, robot
+        self.plant_timeout = plant_timeout
         self.agent = create(sc, robot)
         self.timing = Timing(sc)
         self.inbox = Inbox(robot, self.agent.neighbours, self.timing, link_model(sc.network.faults, sc.seed))
@@ -115,12 +120,22 @@ class AgentProcess:
             self.wait(lambda: self.inbox.finals_pending(tick, lambda i: f"{i}/ready" in alive), tick)
 
     def next_state(self, after_tick: int) -> State | None:
-        """Wait for the state of a tick after `after_tick`; None once the plant is gone."""
-        def ready():
-            return (self.state is not None and self.state.tick > after_tick) or "plant" not in self.node.alive
-        self.node.take_until(self.take_in, ready, expect=f"state/{self.robot}")
-        s = self.state
-        return s if s is not None and s.tick > after_tick else None
+        """Wait for the state of a tick after `after_tick`; None once the run is over: the
+        plant is gone after the last tick, or gone mid-run and not back within
+        plant_timeout. A plant lost mid-run is most often a cut link (across machines: the
+        lease runs out on both sides), and the plant comes back when the link does; the
+        agent then takes the newest state and rejoins, as a restarted one would."""
+        def newer():
+            return self.state is not None and self.state.tick > after_tick
+
+        self.node.take_until(self.take_in, lambda: newer() or "plant" not in self.node.alive,
+                             expect=f"state/{self.robot}")
+        if not newer() and after_tick < self.node.scenario.ticks - 1:
+            log.warning("agent %d: the plant is gone after tick %d of %d; waiting up to %g s for it to come back",
+                        self.robot, after_tick, self.node.scenario.ticks, self.plant_timeout)
+            self.node.take_until(self.take_in, newer, time.monotonic() + self.plant_timeout,
+                                 expect=f"state/{self.robot}")
+        return self.state if newer() else None
 
     # -- the agent's life -----------------------------------------------------------------
     def run(self) -> None:
@@ -144,7 +159,7 @@ class AgentProcess:
 
 def run_agent(scenario, robot: int, run_id: str, listen, connect, ready_timeout: float, credentials=None) -> int:
     with Node(scenario, run_id, listen, connect, credentials) as node:
-        proc = AgentProcess(node, robot)
+        proc = AgentProcess(node, robot, ready_timeout)
         bus = node.bus
         bus.subscribe(f"state/{robot}")
         for i in proc.agent.neighbours:  # one subscriber per neighbour key, never a wildcard

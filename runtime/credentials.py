@@ -98,14 +98,6 @@ def roles(robots: int, logger: bool = True) -> list[str]:
 # ---------------------------------------------------------------- making them
 
 
-def make(run_id: str, role_names) -> dict[str, "Credentials"]:
-    """A fresh certificate authority for the run and a certificate per role, signed by it
-    (runtime/certificates.py: only the launcher and --make-credentials load the
-    cryptography it takes; a role only reads its credentials)."""
-    from runtime.certificates import make as make_certificates  # noqa: PLC0415
-    return make_certificates(run_id, role_names)
-
-
 # ---------------------------------------------------------------- access control
 
 

@@ -54,7 +54,11 @@ class Launch:
         self.run_id = secrets.token_hex(4)
         self.ready_timeout = ready_timeout
         # fresh credentials for every role, kept in this process and handed over the spawn pipe
-        self.credentials = {} if insecure else credentials.make(self.run_id, self.roles())
+        if insecure:
+            self.credentials = {}
+        else:  # only the launcher loads cryptography (runtime/certificates.py): a role only reads its credentials
+            from runtime.certificates import make  # noqa: PLC0415
+            self.credentials = make(self.run_id, self.roles())
         self.scheme = "tcp" if insecure else "tls"
         self.procs: dict[str, mp.Process] = {}
         self.retired: list[mp.Process] = []  # killed on schedule: to reap, not failures

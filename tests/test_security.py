@@ -16,7 +16,7 @@ import zenoh
 
 from broker_free_sim import codec, scenario
 from broker_free_sim.messages import Best, Control, State
-from runtime import credentials
+from runtime import certificates
 from tests.proc_util import finish, make_credentials, peer_config, pid_alive, read_pids, start_roles, wait_for
 from tests.test_distributed import EXACT, SMALL, inprocess, running, ticks_written
 
@@ -52,7 +52,7 @@ def test_a_peer_without_the_runs_credentials_cannot_join_or_steer(tmp_path):
         info = json.loads((out / "processes.json").read_text())
         endpoints = list(info["endpoints"].values())
         assert all(e.startswith("tls/127.0.0.1:") for e in endpoints)
-        other_run = credentials.make("another-run", ["agent:1"])["agent:1"]  # a valid-looking role from another CA
+        other_run = certificates.make("another-run", ["agent:1"])["agent:1"]  # a valid-looking role from another CA
         other_file = tmp_path / "other.json"
         other_run.save(other_file)
         plain = peer_config([e.replace("tls/", "tcp/") for e in endpoints])  # plain TCP to the TLS ports

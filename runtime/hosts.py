@@ -1,0 +1,278 @@
+"""One description of a run over several machines: a hosts file says which role runs
+where; `launch.py --plan-hosts HOSTS.toml --run-id ID --out DIR SCENARIO [flags]` makes
+the run's credentials and writes, per host, a folder with its roles' credentials and a
+`start.sh` that starts them with the right --listen and --connect endpoints.
+
+    [[host]]
+    name = "a"                      # the folder of its script and credentials
+    address = "10.0.0.1"            # where the other hosts reach it; its roles listen there
+    roles = ["plant", "logger"]
+    port = 7447                     # optional (default 7447): its roles take port, port + 1, ...
+
+Every role of the scenario (the plant, each agent:<j>) is placed on exactly one host;
+the logger is optional. The connect lists form the full mesh that Zenoh peers need
+(peers do not relay for each other): in the order of the file, each role connects to
+every role before it, so each pair is linked once, by the later role, and a role started
+before the ones it connects to retries until they are up.
+
+The scripts set ZENOH_RUNTIME (unless it is set) to one app and one tx thread without
+handing Zenoh's receive tasks over to the app thread as runtime/transport.py does. After
+a real cut of one host's link (bench/hosts.py cut), with that hand-over the plant
+stopped stepping from the lease until the cut agent had rejoined in 4 runs of 5
+(--zenoh-runtime transport); with this setting it stopped only until the link was back,
+in 3 runs of 7, and went on in the others.
+"""
+
+from __future__ import annotations
+
+import ipaddress
+import re
+import shlex
+import sys
+import tomllib
+from dataclasses import dataclass
+from pathlib import Path
+
+from runtime.cli import FLAGS
+from runtime.roles import parse_role
+
+DEFAULT_PORT = 7447
+ZENOH_RUNTIME = "(app: (worker_threads: 1), tx: (worker_threads: 1))"  # see start_script
+NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]{0,62}")
+HOSTNAME = re.compile(r"[A-Za-z0-9]([A-Za-z0-9-]{0,61}[A-Za-z0-9])?(\.[A-Za-z0-9]([A-Za-z0-9-]{0,61}[A-Za-z0-9])?)*")
+
+
+class HostsError(ValueError):
+    """A hosts file that cannot be planned; the message names the file and the field (exit status 2)."""
+
+
+@dataclass(frozen=True)
+class Host:
+    name: str
+    address: str
+    roles: tuple[str, ...]
+    port: int = DEFAULT_PORT
+
+
+@dataclass(frozen=True)
+class Placement:
+    """One role of the run: its host, the endpoint it listens on, those it connects to."""
+
+    role: str
+    host: Host
+    listen: str
+    connect: tuple[str, ...]
+
+
+# ---------------------------------------------------------------- reading the hosts file
+
+
+def load(path: Path, robots: int) -> list[Host]:
+    """The hosts of a hosts file, checked against a scenario of `robots` robots."""
+    path = Path(path)
+    try:
+        raw = tomllib.loads(path.read_text())
+    except OSError as e:
+        raise HostsError(f"hosts file {path}: cannot read it ({e.strerror})") from None
+    except tomllib.TOMLDecodeError as e:
+        raise HostsError(f"hosts file {path}: not valid TOML ({e})") from None
+    return parse(raw, robots, str(path))
+
+
+def parse(raw: dict, robots: int, where: str = "hosts file") -> list[Host]:
+    def bad(field: str, problem: str):
+        return HostsError(f"{where}: {field}: {problem}")
+
+    unknown = sorted(set(raw) - {"host"})
+    if unknown:
+        raise bad(unknown[0], "unknown key (a hosts file has only [[host]] tables)")
+    tables = raw.get("host")
+    if not isinstance(tables, list) or not tables or not all(isinstance(t, dict) for t in tables):
+        raise bad("host", "expected one [[host]] table per machine, at least one")
+    hosts, placed, names, ports = [], {}, set(), {}
+    for n, t in enumerate(tables):
+        field = f"host[{n}]"
+        unknown = sorted(set(t) - {"name", "address", "roles", "port"})
+        if unknown:
+            raise bad(f"{field}.{unknown[0]}", "unknown key (expected name, address, roles, port)")
+        for key in ("name", "address", "roles"):
+            if key not in t:
+                raise bad(f"{field}.{key}", "missing")
+        name = t["name"]
+        if not isinstance(name, str) or not NAME.fullmatch(name):
+            raise bad(f"{field}.name", f"got {name!r}, expected letters, digits, '_', '.', '-' (a folder name)")
+        if name in names:
+            raise bad(f"{field}.name", f"{name!r} names two hosts")
+        names.add(name)
+        address = t["address"]
+        if not isinstance(address, str) or not valid_address(address):
+            raise bad(f"{field}.address", f"got {address!r}, expected an IP address or a host name")
+        roles = t["roles"]
+        if not isinstance(roles, list) or not roles or not all(isinstance(r, str) for r in roles):
+            raise bad(f"{field}.roles", "expected a non-empty list of roles: plant, logger, agent:<j>")
+        for role in roles:
+            try:
+                parse_role(role, robots)
+            except ValueError as e:
+                raise bad(f"{field}.roles", str(e)) from None
+            if role in placed:
+                raise bad(f"{field}.roles", f"{role} is placed on host {placed[role]!r} already")
+            placed[role] = name
+        port = t.get("port", DEFAULT_PORT)
+        if isinstance(port, bool) or not isinstance(port, int) or not 1 <= port <= 65536 - len(roles):
+            raise bad(f"{field}.port", f"got {port!r}, expected an integer with port + {len(roles) - 1} <= 65535")
+        for p in range(port, port + len(roles)):
+            if (address, p) in ports:
+                raise bad(f"{field}.port", f"{address}:{p} is taken by host {ports[address, p]!r}")
+            ports[address, p] = name
+        hosts.append(Host(name, address, tuple(roles), port))
+    missing = [r for r in ["plant"] + [f"agent:{j}" for j in range(robots)] if r not in placed]
+    if missing:
+        raise bad("roles", f"{', '.join(missing)} placed on no host (every role but the logger must be)")
+    return hosts
+
+
+def valid_address(address: str) -> bool:
+    try:
+        ipaddress.ip_address(address)
+        return True
+    except ValueError:
+        return bool(HOSTNAME.fullmatch(address)) and len(address) <= 253
+
+
+def endpoint(scheme: str, address: str, port: int) -> str:
+    host = f"[{address}]" if ":" in address else address  # an IPv6 address
+    return f"{scheme}/{host}:{port}"
+
+
+def mesh(hosts: list[Host], scheme: str = "tls") -> list[Placement]:
+    """Every role with its endpoint; in the file's order each connects to all before it."""
+    placements, before = [], []
+    for host in hosts:
+        for n, role in enumerate(host.roles):
+            listen = endpoint(scheme, host.address, host.port + n)
+            placements.append(Placement(role, host, listen, tuple(before)))
+            before.append(listen)
+    return placements
+
+
+# ---------------------------------------------------------------- writing the plan
+
+
+def scenario_argv(scenario, args) -> list[str]:
+    """The scenario and its flags as given to launch.py (parsed `args`), to repeat on every host."""
+    argv = [str(scenario)] if scenario is not None else []
+    for f in FLAGS:
+        value = getattr(args, f.dest, None)
+        if value is None:
+            continue
+        if f.const is not None:
+            argv.append(f"--{f.name}")
+        elif f.repeat:
+            for v in value:
+                argv += [f"--{f.name}", str(v)]
+        elif f.nargs:
+            argv += [f"--{f.name}", *map(repr, value)]
+        else:
+            argv += [f"--{f.name}", value if isinstance(value, str) else repr(value)]
+    return argv
+
+
+def credentials_file(role: str) -> str:
+    return role.replace(":", "-") + ".json"
+
+
+def role_command(p: Placement, run_id: str, scenario_args: list[str], extra: list[str]) -> str:
+    """The shell line that starts one role (credentials beside the script, outputs in $OUT)."""
+    words = [*scenario_args, "--role", p.role, "--run-id", run_id, *extra, "--listen", p.listen]
+    if p.connect:
+        words += ["--connect", *p.connect]
+    line = " ".join(shlex.quote(w) for w in words)
+    return f'"$PYTHON" launch.py {line} --credentials "$HERE/{credentials_file(p.role)}" --out "$OUT"'
+
+
+def start_script(host: Host, placements: list[Placement], run_id: str, scenario_args: list[str],
+                 has_logger: bool, ready_timeout: float | None, record: str | None) -> str:
+    lines = [
+        "#!/bin/sh",
+        f"# formation-mpc run {run_id}: the roles of host {host.name} ({', '.join(host.roles)}).",
+        f"# Made by launch.py --plan-hosts. Copy this folder to {host.name} only (it holds the roles'",
+        "# credentials) and run it there from the project's folder: sh PATH/TO/THIS/start.sh",
+        f"# Outputs in $OUT (default runs/{run_id}); PYTHON (default python3) runs launch.py.",
+        "# Ctrl-C or SIGTERM stops every role of this host; the status is the first failure's.",
+        'HERE=$(cd "$(dirname "$0")" && pwd)',
+        'PYTHON=${PYTHON:-python3}',
+        "# Zenoh's receive, network and accept tasks on their own threads (not handed over to one",
+        "# app thread as runtime/transport.py does for many peers on one machine): with that",
+        "# hand-over a cut link stalled the whole session until the link came back (bench/hosts.py).",
+        f'export ZENOH_RUNTIME="${{ZENOH_RUNTIME:-{ZENOH_RUNTIME}}}"',
+        f'OUT=${{OUT:-runs/{shlex.quote(run_id)}}}',
+        'pids=""',
+        "trap 'kill -TERM $pids 2>/dev/null; wait; exit 130' INT",
+        "trap 'kill -TERM $pids 2>/dev/null; wait; exit 143' TERM",
+    ]
+    for p in placements:
+        extra = []
+        if ready_timeout is not None:
+            extra += ["--ready-timeout", repr(ready_timeout)]
+        if p.role == "plant" and has_logger:
+            extra.append("--expect-logger")
+        elif p.role == "logger" and record:
+            extra += ["--record", record]
+        lines += [role_command(p, run_id, scenario_args, extra) + " &", 'pids="$pids $!"']
+    lines += [
+        "status=0",
+        "for pid in $pids; do",
+        '  wait "$pid" || { s=$?; [ "$status" -ne 0 ] || status=$s; }',
+        "done",
+        'exit "$status"',
+    ]
+    return "\n".join(lines) + "\n"
+
+
+def write_plan(hosts: list[Host], run_id: str, scenario_args: list[str], out: Path, credentials: dict,
+               ready_timeout: float | None = None, record: str | None = None) -> dict[str, Path]:
+    """Each host's folder in `out` (its start.sh, its roles' credentials, mode 0600); the scripts by host."""
+    placements = mesh(hosts)
+    has_logger = any(p.role == "logger" for p in placements)
+    scripts = {}
+    for host in hosts:
+        folder = out / host.name
+        folder.mkdir(parents=True, exist_ok=True)
+        mine = [p for p in placements if p.host is host]
+        for p in mine:
+            credentials[p.role].save(folder / credentials_file(p.role))
+        script = folder / "start.sh"
+        script.write_text(start_script(host, mine, run_id, scenario_args, has_logger, ready_timeout, record))
+        script.chmod(0o755)
+        scripts[host.name] = script
+    return scripts
+
+
+def plan_main(parser, args, sc) -> int:
+    """launch.py --plan-hosts HOSTS --run-id ID [--out DIR] SCENARIO [flags]: exit status 0,
+    or 2 for a bad hosts file (the message names the file and the field)."""
+    from runtime.certificates import make  # noqa: PLC0415
+    if not args.run_id:
+        parser.error("--plan-hosts needs --run-id (the id every role of the run will use)")
+    if not NAME.fullmatch(args.run_id):
+        parser.error(f"--run-id {args.run_id!r}: expected letters, digits, '_', '.', '-' (it names keys and files)")
+    if args.insecure:
+        parser.error("--plan-hosts makes credentials for an authenticated run: drop --insecure")
+    try:
+        hosts = load(args.plan_hosts, sc.robots)
+    except HostsError as e:
+        print(f"launch.py: error: {e}", file=sys.stderr)
+        return 2
+    if args.no_record and any("logger" in h.roles for h in hosts):
+        parser.error(f"{args.plan_hosts} places a logger, which needs a recording: drop --no-record")
+    out = args.out or Path(f"hosts-{args.run_id}")
+    roles = [r for h in hosts for r in h.roles]
+    scripts = write_plan(hosts, args.run_id, scenario_argv(args.scenario, args), out, make(args.run_id, roles),
+                         None if args.ready_timeout == 30.0 else args.ready_timeout,
+                         None if args.record is None else str(args.record))
+    print(f"launch.py: run {args.run_id}: copy each folder of {out}/ to its host only (it holds the roles' "
+          "credentials), then run there, from the project's folder:")
+    for name, script in scripts.items():
+        print(f"  {name}: sh {script}")
+    return 0

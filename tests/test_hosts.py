@@ -1,0 +1,186 @@
+"""Runs across hosts: the hosts file and the plan made from it (runtime/hosts.py, launch.py
+--plan-hosts), and real runs over network namespaces (bench/hosts.py's Lab), each host's
+roles started by the script the plan wrote for it: a plant, a logger and three agents on
+three hosts equal the in-process run; a real cut of one agent's link mid-run is survived
+and reported. The namespace tests need root and iproute2 and are skipped without."""
+
+from __future__ import annotations
+
+import json
+import re
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from bench.hosts import EXACT, SMALL, THREE_HOSTS, HostRun, Lab, cut_and_rejoin, inprocess, namespaces_unavailable
+from runtime import hosts
+from tests.proc_util import ROOT, metrics
+
+NO_NAMESPACES = namespaces_unavailable()
+needs_namespaces = pytest.mark.skipif(NO_NAMESPACES is not None, reason=f"hosts as namespaces: {NO_NAMESPACES}")
+THREE = [{"name": "a", "address": "10.0.0.1", "roles": ["plant", "logger"]},
+         {"name": "b", "address": "10.0.0.2", "roles": ["agent:0", "agent:1"]},
+         {"name": "c", "address": "10.0.0.3", "roles": ["agent:2"], "port": 9000}]
+
+
+@pytest.fixture
+def labs():
+    """Make Labs (namespaces and links, unique names); every one is removed afterwards,
+    with whatever still runs inside it, whether the test passed or not."""
+    made = []
+
+    def make(placement):
+        lab = Lab(placement)
+        made.append(lab)
+        lab.open()
+        return lab
+    yield make
+    for lab in made:
+        lab.close()
+
+
+def plan_hosts(tmp_path, host_tables, *args):
+    """launch.py --plan-hosts on a hosts file of these tables: (status, stderr, plan folder)."""
+    lines = []
+    for t in host_tables:
+        lines.append("[[host]]")
+        lines += [f"{k} = {json.dumps(v)}" for k, v in t.items()]
+    (tmp_path / "hosts.toml").write_text("\n".join(lines) + "\n")
+    p = subprocess.run([sys.executable, str(ROOT / "launch.py"), *args, "--plan-hosts", str(tmp_path / "hosts.toml"),
+                        "--run-id", "demo", "--out", str(tmp_path / "plan")], cwd=ROOT, capture_output=True,
+                       text=True, timeout=120)
+    return p.returncode, p.stderr, tmp_path / "plan"
+
+
+# ---------------------------------------------------------------- the hosts file and the plan
+
+
+@pytest.mark.parametrize("tables, field", [
+    ([{"name": "b", "address": "10.0.0.2", "roles": ["agent:0", "agent:1", "agent:2"]}], "roles: plant"),
+    ([{**THREE[0], "adress": "x"}, *THREE[1:]], "host[0].adress"),
+    ([THREE[0], {**THREE[1], "roles": ["agent:0", "agent:7"]}, THREE[2]], "host[1].roles"),
+    ([THREE[0], {**THREE[1], "roles": ["agent:0", "agent:1", "plant"]}, THREE[2]], "plant is placed on host 'a'"),
+    ([{**THREE[0], "port": "7447"}, *THREE[1:]], "host[0].port"),
+    ([{**THREE[0], "port": 65535}, *THREE[1:]], "host[0].port"),
+    ([THREE[0], {**THREE[1], "address": "10.0.0.1"}, THREE[2]], "host[1].port: 10.0.0.1:7447 is taken"),
+    ([{**THREE[0], "address": "not an address"}, *THREE[1:]], "host[0].address"),
+    ([{**THREE[0], "name": "../a"}, *THREE[1:]], "host[0].name"),
+    ([THREE[0], {**THREE[1], "name": "a"}, THREE[2]], "host[1].name"),
+    ([{k: v for k, v in THREE[0].items() if k != "roles"}, *THREE[1:]], "host[0].roles: missing"),
+], ids=["no-plant", "unknown-key", "bad-role", "twice", "port-type", "port-range", "port-taken", "address",
+        "name", "same-name", "missing-roles"])
+def test_hosts_file_errors_name_the_field(tables, field):
+    with pytest.raises(hosts.HostsError, match=re.escape(field)):
+        hosts.parse({"host": tables}, robots=3)
+
+
+def test_a_bad_hosts_file_exits_2_naming_the_file_and_the_field(tmp_path):
+    code, err, plan = plan_hosts(tmp_path, [THREE[0], {**THREE[1], "roles": ["agent:0", "agent:9"]}, THREE[2]])
+    assert code == 2 and "hosts.toml: host[1].roles" in err and "agent:9" in err
+    assert not plan.exists()
+    (tmp_path / "hosts.toml").write_text("[[host]\n")
+    p = subprocess.run([sys.executable, str(ROOT / "launch.py"), "--plan-hosts", str(tmp_path / "hosts.toml"),
+                        "--run-id", "demo", "--out", str(plan)], cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert p.returncode == 2 and "not valid TOML" in p.stderr
+
+
+def script_roles(script_text):
+    """(role, listen, connect list) of each launch.py line of a start.sh."""
+    out = []
+    for line in script_text.splitlines():
+        if " launch.py " in line and "--role" in line:
+            words = line.split()
+            connect = []
+            if "--connect" in words:
+                rest = words[words.index("--connect") + 1:]
+                connect = rest[:next((i for i, w in enumerate(rest) if w.startswith("--")), len(rest))]
+            out.append((words[words.index("--role") + 1], words[words.index("--listen") + 1], connect))
+    return out
+
+
+def test_hosts_plan_writes_each_hosts_credentials_and_a_full_mesh(tmp_path):
+    code, err, plan = plan_hosts(tmp_path, THREE, "paper_tuned", "--duration", "4", "--drop", "0.1",
+                                 "--partition", "0|1,2@1-2")
+    assert code == 0, err
+    assert sorted(p.name for p in plan.iterdir()) == ["a", "b", "c"]
+    assert {f.name: f.stat().st_mode & 0o777 for f in (plan / "b").iterdir()} == {
+        "agent-0.json": 0o600, "agent-1.json": 0o600, "start.sh": 0o755}
+    assert json.loads((plan / "c" / "agent-2.json").read_text())["role"] == "agent:2"
+    placed = {}
+    for host in "abc":
+        text = (plan / host / "start.sh").read_text()
+        assert "paper_tuned --duration 4.0 --drop 0.1 --partition '0|1,2@1-2'" in text  # the scenario on every host
+        for role, listen, connect in script_roles(text):
+            placed[role] = (host, listen, connect)
+    assert placed["agent:2"][1] == "tls/10.0.0.3:9000" and placed["logger"][1] == "tls/10.0.0.1:7448"
+    assert "--expect-logger" in (plan / "a" / "start.sh").read_text()
+    listen = {role: ep for role, (_, ep, _) in placed.items()}
+    pairs = [frozenset((a, b)) for a, (_, _, connect) in placed.items()
+             for b in (r for r, ep in listen.items() if ep in connect)]
+    assert len(pairs) == len(set(pairs)) == 5 * 4 // 2  # every pair of roles linked, once
+
+
+def test_hosts_plan_refuses_a_logger_without_recording(tmp_path):
+    code, err, _ = plan_hosts(tmp_path, THREE, "--no-record")
+    assert code == 2 and "logger" in err
+
+
+# ---------------------------------------------------------------- real runs over namespaces
+
+
+@needs_namespaces
+def test_hosts_run_across_namespaces_equals_the_inprocess_run(tmp_path, labs):
+    placement = {**THREE_HOSTS, "a": ["plant", "logger"]}
+    args = ["--duration", "3", *SMALL, *EXACT]
+    lab = labs(placement)
+    run = HostRun(lab, placement, tmp_path / "hosts", args)
+    run.plan()
+    try:
+        run.start_all()
+        status = run.wait(120)
+    finally:
+        run.stop()
+    assert status == {"a": 0, "b": 0, "c": 0}, run.logs()
+    assert not any(lab.pids(lab.ns(h)) for h in placement)  # every role ended by itself
+    want = inprocess(tmp_path / "inprocess", *args)
+    assert (run.out / "metrics.csv").read_text() == (tmp_path / "inprocess" / "metrics.csv").read_text()
+    s = run.summary()
+    assert s["authenticated"] is True and s["agent_events"] == [] and s["messages"] == want["messages"]
+    assert (run.out / "run.rrd").stat().st_size > 0  # the logger on host a recorded it
+
+
+@needs_namespaces
+def test_hosts_real_link_cut_is_survived_and_reported(tmp_path, labs):
+    """Agent 2's link goes down for 2 s mid-run: after the lease (1 s) the plant and its
+    neighbours stop waiting for it and the plant applies the fallback; the agent, having
+    lost the plant, waits for it, and when the link is back it rejoins by itself (nothing
+    restarts it) and the run completes. The outage's ticks are wall time: the baseline is
+    the in-process run with the same outage (kill and restart at the ticks the plant
+    reported), as for a killed and restarted agent. The default exchange timeout (0.5 s):
+    with 30 s a neighbour waited all of it once, for bests of the tick the agent joined at."""
+    args = ["--duration", "90", *SMALL]
+    lab = labs(THREE_HOSTS)
+    run = HostRun(lab, THREE_HOSTS, tmp_path / "hosts", args)
+    run.plan()
+    try:
+        run.start_all()
+        cut = cut_and_rejoin(run, "c", after_s=2.0, cut_s=2.0)
+        status = run.wait(120)
+        assert not cut["ended_by_itself"]  # the cut agent waited for the plant
+    finally:
+        run.stop()
+    assert status == {"a": 0, "b": 0, "c": 0}, run.logs()
+    s = run.summary()
+    assert s["ticks"] == 900
+    ev = [(e["robot"], e["event"], e["tick"]) for e in s["agent_events"]]
+    assert [(r, e) for r, e, _ in ev] == [(2, "lost"), (2, "joined")], ev  # no other robot was lost
+    lost, joined = ev[0][2], ev[-1][2]
+    assert cut["rows_at_cut"] <= lost < joined < 900
+    baseline = inprocess(tmp_path / "same_outage", *args, "--kill", f"2@{lost / 10:g}",
+                         "--restart", f"2@{joined / 10:g}")
+    assert baseline["fallback_ticks"] <= s["fallback_ticks"] <= baseline["fallback_ticks"] + 10
+    end = metrics(run.out)["e_F"][-20:].mean()
+    assert end < 2 * metrics(tmp_path / "same_outage")["e_F"][-20:].mean() + 1e-4
+    assert np.isfinite(metrics(run.out)["e_F"]).all()
