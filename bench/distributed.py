@@ -10,7 +10,7 @@ Targets (2-core machine, paper scenario, sync): distributed step <= 3.5x the in-
 step, real-time factor >= 3, step <= 1.25x generations x the lockstep round; ring of 24
 robots <= 180 ms per step.
 
-  python bench/distributed.py [--duration 10] [--rings 6 12 24] [--delays 0 1 5 20] [--no-recording-run]
+  python bench/distributed.py [--duration 10] [--rings 6 12 24] [--delays 0 1 5 10 20] [--no-recording-run]
 """
 
 from __future__ import annotations
@@ -44,8 +44,8 @@ def main(argv=None) -> int:
     p.add_argument("--duration", type=float, default=10.0, help="simulated seconds per run (default 10)")
     p.add_argument("--rings", type=int, nargs="*", default=[6, 12, 24], help="ring sizes to run")
     p.add_argument("--no-recording-run", action="store_true", help="skip the paper run with recording")
-    p.add_argument("--delays", type=float, nargs="*", default=[0.0, 1.0, 5.0, 20.0], metavar="MS",
-                   help="link delays (ms) at which to time the paper step (default 0 1 5 20; none: skip)")
+    p.add_argument("--delays", type=float, nargs="*", default=[0.0, 1.0, 5.0, 10.0, 20.0], metavar="MS",
+                   help="link delays (ms) at which to time the paper step (default 0 1 5 10 20; none: skip)")
     p.add_argument("--security-pairs", type=int, default=2, metavar="N",
                    help="paper runs authenticated and --insecure, alternately, N pairs (default 2; 0: none)")
     a = p.parse_args(argv)

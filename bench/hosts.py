@@ -13,13 +13,15 @@ Hosts: a (plant), b (agents 0 and 1), c (agent 2); paper scenario, sync, small s
 particles x 20 generations). Every namespace, link and process is removed when a run
 ends, also when it fails.
 
-What a real cut showed (Zenoh 1.10.2): the lease declares the cut agent lost 0.8-1.0 s
-after the cut, and the agent, having lost the plant, ends its run; its process then
-waits in its session's close until the link is back, so a host must restart it. After
-the lease the uncut peers can stall as well: with start.sh's Zenoh threads the plant
-stepped no tick from the lease until the link was back in 3 runs of 7; with
-runtime/transport.py's (--zenoh-runtime transport) it stepped none until the restarted
-agent had joined in 4 runs of 5, and none until the link was back in the fifth.
+What a real cut showed (Zenoh 1.10.2; a 2 s cut 2 s into the run): the lease declares the
+cut agent lost 1.0 s after the cut; the agent waits for the plant (at most the ready
+timeout) and rejoins by itself 0.9-1.3 s after the link is back (6 runs of 6), the plant
+applying the fallback to its robot meanwhile. With start.sh's Zenoh threads the uncut
+peers stepped on through the cut (3 runs of 3); with runtime/transport.py's
+(--zenoh-runtime transport) the plant stepped no tick from the lease until the link was
+back (3 runs of 3). (Before the agent waited for the plant it ended its run and hung in
+its session's close until the link was back; the uncut peers then stalled in 3 runs of 7
+with start.sh's threads.)
 """
 
 from __future__ import annotations

@@ -17,10 +17,10 @@ before the ones it connects to retries until they are up.
 
 The scripts set ZENOH_RUNTIME (unless it is set) to one app and one tx thread without
 handing Zenoh's receive tasks over to the app thread as runtime/transport.py does. After
-a real cut of one host's link (bench/hosts.py cut), with that hand-over the plant
-stopped stepping from the lease until the cut agent had rejoined in 4 runs of 5
-(--zenoh-runtime transport); with this setting it stopped only until the link was back,
-in 3 runs of 7, and went on in the others.
+a real 2 s cut of one host's link (bench/hosts.py cut), with that hand-over the plant
+stepped no tick from the lease until the link was back (3 runs of 3, --zenoh-runtime
+transport); with this setting the uncut roles stepped on through the cut (3 runs of 3).
+On one machine the hand-over is kept: it makes the loopback step about 10 % faster.
 """
 
 from __future__ import annotations

@@ -37,7 +37,10 @@ POLL_S = 0.005  # the longest block on one of several channels when the caller e
 
 # Zenoh's async pools with one worker each (unless the user set ZENOH_RUNTIME): a run puts
 # 4-25 peers on a 2-core machine, and their default thread pools only fight over the cores.
-# Measured on the paper scenario: 56-63 ms per control step against 61-63 ms by default.
+# Measured on the paper scenario: 56-63 ms per control step against 61-63 ms by default;
+# handing the receive tasks over to the app thread as well: 52.8-62.6 ms against
+# 60.6-71.4 ms without (3 runs each, alternated). Across machines the hand-over stalled
+# the whole session through a cut link, so the scripts of runtime/hosts.py leave it out.
 ZENOH_RUNTIME = ("(rx: (handover: app), net: (handover: app), acc: (handover: app), "
                  "app: (worker_threads: 1), tx: (worker_threads: 1))")
 
