@@ -181,6 +181,12 @@ def test_hosts_real_link_cut_is_survived_and_reported(tmp_path, labs):
     baseline = inprocess(tmp_path / "same_outage", *args, "--kill", f"2@{lost / 10:g}",
                          "--restart", f"2@{joined / 10:g}")
     assert baseline["fallback_ticks"] <= s["fallback_ticks"] <= baseline["fallback_ticks"] + 10
-    end = metrics(run.out)["e_F"][-20:].mean()
-    assert end < 2 * metrics(tmp_path / "same_outage")["e_F"][-20:].mean() + 1e-4
-    assert np.isfinite(metrics(run.out)["e_F"]).all()
+    # The formation recovers after the rejoin as it does after the same outage in-process.
+    # The run after an outage is chaotic (a tick's shift of the outage moves e_F over the
+    # last 20 ticks by 2x either way: 6 bench runs), so the check is the recovery itself:
+    # the end's e_F is a small part of the outage's peak (1-4 % in those runs, real and
+    # in-process alike); a robot that never caught up would keep it near the peak.
+    for folder in (run.out, tmp_path / "same_outage"):
+        e_F = metrics(folder)["e_F"]
+        assert np.isfinite(e_F).all()
+        assert e_F[-20:].mean() < 0.1 * e_F.max(), folder
