@@ -12,6 +12,7 @@ from agents import central, gaps, problem, solvers
 from broker_free_sim import scenario
 from broker_free_sim.cost import swarm_cost
 from broker_free_sim.model import rollout, shift_plan
+from tests.numeric import central_difference
 
 
 def paper_problem(tick=7, jitter=0.02, seed=0):
@@ -77,11 +78,7 @@ def test_gradient_equals_central_finite_differences(potential):
         x = random_plans(pr, rng, 0.3).ravel()
         f, g = problem.team_cost_and_grad(pr, x, potential)
         assert f == pytest.approx(problem.team_cost(pr, x, potential))
-        h, fd = 1e-6, np.empty_like(x)
-        for i in range(x.size):
-            e = np.zeros_like(x)
-            e[i] = h
-            fd[i] = (problem.team_cost(pr, x + e, potential) - problem.team_cost(pr, x - e, potential)) / (2 * h)
+        fd = central_difference(lambda y: problem.team_cost(pr, y, potential), x, 1e-6)
         np.testing.assert_allclose(g, fd, rtol=0, atol=1e-7 * np.abs(g).max())
 
 
@@ -257,11 +254,7 @@ def test_a_robots_cost_and_gradient_are_the_swarms_cost_and_its_finite_differenc
         u = plans[j]
         f, g = robot.cost_and_grad(u)
         assert f == pytest.approx(problem.robot_costs(pr, plans)[j], rel=1e-11)
-        h, fd = 1e-6, np.empty_like(u)
-        for i in range(u.size):
-            e = np.zeros_like(u)
-            e[i] = h
-            fd[i] = (robot.cost(u + e) - robot.cost(u - e)) / (2 * h)
+        fd = central_difference(robot.cost, u, 1e-6)
         np.testing.assert_allclose(g, fd, rtol=0, atol=1e-7 * np.abs(g).max())
 
 

@@ -14,6 +14,7 @@ from broker_free_sim import scenario
 from broker_free_sim.cost import swarm_cost
 from broker_free_sim.safety import Safety, SafetyMeter, clearances, constant_velocity, sensed_states, sensing_tracks
 from broker_free_sim.validation import ScenarioError
+from tests.numeric import central_difference
 
 
 def straight_plan(v: float, steps: int) -> np.ndarray:
@@ -73,11 +74,7 @@ def test_the_gradient_with_keep_clear_terms_equals_finite_differences(potential)
                                                        pr.v_max, pr.omega_max), x, potential)
         active += f > plain * (1 + 1e-6)  # the hinges are on
         assert f == pytest.approx(problem.team_cost(pr, x, potential), rel=1e-12)
-        h, fd = 1e-7, np.empty_like(x)
-        for i in range(x.size):
-            e = np.zeros_like(x)
-            e[i] = h
-            fd[i] = (problem.team_cost(pr, x + e, potential) - problem.team_cost(pr, x - e, potential)) / (2 * h)
+        fd = central_difference(lambda y: problem.team_cost(pr, y, potential), x, 1e-7)
         np.testing.assert_allclose(g, fd, rtol=0, atol=1e-6 * np.abs(g).max())
     assert active == 3
 
