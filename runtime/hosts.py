@@ -10,7 +10,8 @@ the run's credentials and writes, per host, a folder with its roles' credentials
     port = 7447                     # optional (default 7447): its roles take port, port + 1, ...
 
 Every role of the scenario (the plant, each agent:<j>) is placed on exactly one host;
-the logger is optional. The connect lists form the full mesh that Zenoh peers need
+the logger is optional, and best beside the plant (a cut between them stalls the plant:
+plan_main warns). The connect lists form the full mesh that Zenoh peers need
 (peers do not relay for each other): in the order of the file, each role connects to
 every role before it, so each pair is linked once, by the later role, and a role started
 before the ones it connects to retries until they are up.
@@ -266,6 +267,12 @@ def plan_main(parser, args, sc) -> int:
         return 2
     if args.no_record and any("logger" in h.roles for h in hosts):
         parser.error(f"{args.plan_hosts} places a logger, which needs a recording: drop --no-record")
+    plant_host = next(h for h in hosts if "plant" in h.roles)
+    logger_host = next((h for h in hosts if "logger" in h.roles), plant_host)
+    if logger_host is not plant_host:
+        print(f"launch.py: warning: the logger is on host {logger_host.name!r}, the plant on {plant_host.name!r}: "
+              f"if the link between them goes down, the plant's puts to the logger wait on it (up to Zenoh's 5 s block "
+              f"timeout), and so does the run; put the logger beside the plant", file=sys.stderr)
     out = args.out or Path(f"hosts-{args.run_id}")
     roles = [r for h in hosts for r in h.roles]
     scripts = write_plan(hosts, args.run_id, scenario_argv(args.scenario, args), out, make(args.run_id, roles),

@@ -1,12 +1,14 @@
 """The Rerun logger as its own process: subscribe to what the recording draws (states,
 controls, telemetry, the plant's tick records; not the hundreds of best particles per tick), feed the
-Recorder, write one .rrd. It ends when the plant is gone (the run is over), after a
-short grace for the last messages, and closes the file on every path. A robot whose
+Recorder, write one .rrd. It ends when the plant is gone after the run's last tick,
+after a short grace for the last messages, and closes the file on every path; a plant
+gone before it is waited for (a cut link), at most the ready timeout. A robot whose
 agent goes is logged as lost only once the plant's next tick shows the run went on."""
 
 from __future__ import annotations
 
 import json
+import logging
 import time
 from pathlib import Path
 
@@ -14,13 +16,32 @@ from broker_free_sim.messages import TickRecord
 from runtime.node import Liveliness, Message, Node
 from viz.recorder import Recorder
 
+console = logging.getLogger("formation-mpc")  # stderr, beside the recording
+
+
+def plant_back(node: Node, log, recorder: Recorder, timeout: float) -> bool:
+    """The plant went before the run's last tick: most often a cut link (across machines the
+    lease runs out on both sides), and the plant comes back with the link. Wait for it, at
+    most `timeout`, as the agents do; say so in the recording either way."""
+    tick = recorder.last_tick
+    text = f"the plant is gone after tick {tick}; waiting up to {timeout:g} s for it to come back"
+    console.warning("logger: %s", text)
+    recorder.warn(text, tick)
+    node.take_until(log, lambda: "plant" in node.alive, time.monotonic() + timeout)
+    back = "plant" in node.alive
+    recorder.info(f"the plant is back after tick {tick}" if back else
+                  f"the plant did not come back within {timeout:g} s: the recording ends at tick {tick}", recorder.last_tick)
+    return back
+
 
 def run_logger(scenario, run_id: str, listen, connect, ready_timeout: float, record: Path,
                out_dir: Path, credentials=None) -> int:
     record.parent.mkdir(parents=True, exist_ok=True)
     recorder = Recorder(scenario, record, run_id)
     lost: dict[str, int] = {}  # robots whose token went, and the tick then: a loss only if the run goes on
+    unheard: set[str] = set()  # robots whose tokens went with the plant's: the logger's own link, not theirs
     running = False  # from the run's start on, agents that come and go are logged
+    cut_off = False  # the plant is gone mid-run: tokens that go now went with the logger's link
 
     def log(ev):
         if isinstance(ev, Message):
@@ -32,8 +53,12 @@ def run_logger(scenario, run_id: str, listen, connect, ready_timeout: float, rec
                     del lost[name]
         elif isinstance(ev, Liveliness) and running and ev.name.isdigit():
             if ev.alive:
-                if lost.pop(ev.name, None) is not None or recorder.last_tick > 0:  # back, or late: not a start-up join
+                if ev.name in unheard:
+                    unheard.discard(ev.name)
+                elif lost.pop(ev.name, None) is not None or recorder.last_tick > 0:  # back, or late: not a start-up join
                     recorder.info(f"robot {ev.name} joined at tick {recorder.last_tick}")
+            elif cut_off:
+                unheard.add(ev.name)
             else:  # at the end of a run, or on Ctrl-C, every agent goes: no tick follows, no warning
                 lost[ev.name] = recorder.last_tick
 
@@ -46,8 +71,17 @@ def run_logger(scenario, run_id: str, listen, connect, ready_timeout: float, rec
             node.wait_for_peers({"plant"}, ready_timeout, log)
             node.bus.declare_alive("logger/ready")
             running = True  # the joins before tick 0 are no events
-            node.take_until(log, lambda: "plant" not in node.alive)
-            node.take_until(log, deadline=time.monotonic() + 0.5)  # telemetry of the last tick may trail the plant
+            while True:
+                node.take_until(log, lambda: "plant" not in node.alive)
+                node.take_until(log, deadline=time.monotonic() + 0.5)  # telemetry of the last tick may trail the plant
+                if recorder.last_tick >= scenario.ticks - 1:
+                    break
+                unheard.update(lost)  # lost with the plant: the logger cannot tell who else was
+                lost.clear()
+                cut_off = True
+                if not plant_back(node, log, recorder, ready_timeout):
+                    break
+                cut_off = False
             if node.rejects.count:
                 recorder.warn(f"logger rejected {node.rejects.count} malformed message(s)")
     finally:

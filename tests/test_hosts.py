@@ -120,6 +120,16 @@ def test_hosts_plan_writes_each_hosts_credentials_and_a_full_mesh(tmp_path):
     pairs = [frozenset((a, b)) for a, (_, _, connect) in placed.items()
              for b in (r for r, ep in listen.items() if ep in connect)]
     assert len(pairs) == len(set(pairs)) == 5 * 4 // 2  # every pair of roles linked, once
+    assert "warning" not in err  # the logger is beside the plant
+
+
+def test_hosts_plan_warns_of_a_logger_away_from_the_plant(tmp_path):
+    """A cut between them stalls the plant (README: Across machines): the plan says so."""
+    away = [{**THREE[0], "roles": ["plant"]}, {**THREE[1], "roles": ["agent:0", "agent:1", "logger"]}, THREE[2]]
+    code, err, plan = plan_hosts(tmp_path, away)
+    assert code == 0, err
+    assert "warning: the logger is on host 'b', the plant on 'a'" in err
+    assert "--role logger" in (plan / "b" / "start.sh").read_text()
 
 
 def test_hosts_plan_refuses_a_logger_without_recording(tmp_path):
@@ -183,10 +193,11 @@ def test_hosts_real_link_cut_is_survived_and_reported(tmp_path, labs):
     assert baseline["fallback_ticks"] <= s["fallback_ticks"] <= baseline["fallback_ticks"] + 10
     # The formation recovers after the rejoin as it does after the same outage in-process.
     # The run after an outage is chaotic (a tick's shift of the outage moves e_F over the
-    # last 20 ticks by 2x either way: 6 bench runs), so the check is the recovery itself:
-    # the end's e_F is a small part of the outage's peak (1-4 % in those runs, real and
-    # in-process alike); a robot that never caught up would keep it near the peak.
+    # last 20 ticks by 2x either way: 0.03-0.08 m in 6 bench runs, real and in-process
+    # alike), so the check is the recovery itself: the end's e_F is below the start's
+    # (0.21 m, which the team converges from); a robot that never caught up would leave
+    # it near the outage's peak (1.8-3.7 m).
     for folder in (run.out, tmp_path / "same_outage"):
         e_F = metrics(folder)["e_F"]
         assert np.isfinite(e_F).all()
-        assert e_F[-20:].mean() < 0.1 * e_F.max(), folder
+        assert e_F[-20:].mean() < e_F[0], folder

@@ -1,4 +1,4 @@
-"""The exchange's pieces on their own: the inbox on hand-made sequences, and the Zenoh bus's
+"""The inbox and the waits on their own: the inbox on hand-made sequences, and the Zenoh bus's
 waits over two real sessions on loopback (a deadline, a peer coming, the preferred
 channel). Every wait is bounded; every session is closed."""
 
