@@ -129,7 +129,7 @@ def summary(log: RunLog, runtime: str, wall_time_s: float, step_times_s, **extra
     out = {
         "scenario": sc.name, "seed": sc.seed, "runtime": runtime, "mode": sc.network.mode,
         "robots": sc.robots, "ticks": ticks, "duration_s": simulated,
-        "particles": sc.swarm.particles, "generations": sc.swarm.generations,
+        "particles": sc.swarm.particles,  # `generations`: what the agents ran (below), not the setting
         "wall_time_s": wall_time_s,
         "real_time_factor": simulated / wall_time_s if wall_time_s > 0 else None,
         "step_time_ms": percentiles_ms(step_times_s),

@@ -214,12 +214,15 @@ def test_gap_meter_gives_zero_for_the_optimum_and_positive_gaps_elsewhere():
 
 @pytest.mark.parametrize("kind", central.CONTROLLERS)
 def test_a_central_controller_runs_the_paper_scenario_with_the_usual_outputs(tmp_path, kind):
+    from runtime.cli import summary_table
     from runtime.inprocess import run_inprocess
     from tests.proc_util import metrics
     from tests.test_viz import png_size, temporal
     sc = scenario.load(None, {"duration": 1.0, "controller": kind, "swarm.particles": 30, "swarm.generations": 30})
     summary = run_inprocess(sc, tmp_path / kind, quiet=True, record=tmp_path / kind / "run.rrd")
     assert summary["controller"] == kind and summary["ticks"] == 10 and summary["messages"]["sent"] == 0
+    assert "generations" not in summary  # no agents ran generations (a swarm's G there crashed the table)
+    assert "formation e_F" in summary_table(summary)  # the launcher prints it at the end of a run
     cols = metrics(tmp_path / kind)
     assert (cols["prediction_error"] == 0).all()  # each robot's plan is optimised against the others' own
     assert png_size(tmp_path / kind / "trajectories.png") == (1200, 800)
