@@ -54,21 +54,29 @@ class Difference:
         return self.p < 0.05
 
 
+def mean_and_var(x: np.ndarray) -> tuple[float, float]:
+    """The mean and the sample variance (ddof 1) of x (at least 2 values); equal values have
+    none (the float sum would leave ~1e-15 of it, and a spread where there is none)."""
+    if np.all(x == x[0]):
+        return float(x[0]), 0.0
+    return float(x.mean()), float(x.var(ddof=1))
+
+
 def welch(a, b) -> Difference:
     """The difference of the means of a and b (at least 2 values each), Welch's way."""
     from scipy.stats import t
     a, b = np.asarray(a, float), np.asarray(b, float)
     if a.size < 2 or b.size < 2:
         raise ValueError("welch: need at least 2 values in each sample")
-    va, vb = a.var(ddof=1) / a.size, b.var(ddof=1) / b.size
-    d = float(a.mean() - b.mean())
+    (ma, var_a), (mb, var_b) = mean_and_var(a), mean_and_var(b)
+    va, vb = var_a / a.size, var_b / b.size
+    d = ma - mb
     se = math.sqrt(va + vb)
     if se == 0:
-        return Difference(float(a.mean()), float(b.mean()), d, 0.0, 1.0 if d == 0 else 0.0, None, a.size, b.size)
+        return Difference(ma, mb, d, 0.0, 1.0 if d == 0 else 0.0, None, a.size, b.size)
     dof = (va + vb) ** 2 / (va ** 2 / (a.size - 1) + vb ** 2 / (b.size - 1))
     p = float(2 * t.sf(abs(d) / se, dof))
-    return Difference(float(a.mean()), float(b.mean()), d, float(t.ppf(0.975, dof) * se), p,
-                      seeds_needed(a.var(ddof=1), b.var(ddof=1), d), a.size, b.size)
+    return Difference(ma, mb, d, float(t.ppf(0.975, dof) * se), p, seeds_needed(var_a, var_b, d), a.size, b.size)
 
 
 def seeds_needed(var_a: float, var_b: float, d: float) -> int | None:
@@ -179,7 +187,7 @@ def write(folder: Path, results: list[dict]) -> str:
             w.writerow([cell, base, r["figure"], repr(d.mean_a), repr(d.mean_b), repr(d.difference), repr(d.ci95),
                         repr(d.p), d.seeds_needed if d.seeds_needed is not None else "", d.n_a, d.n_b])
             rel = f"{100 * d.difference / d.mean_b:+.0f} %" if d.mean_b else "-"
-            need = "-" if d.seeds_needed is None else ("significant" if d.significant else str(d.seeds_needed))
+            need = "significant" if d.significant else ("-" if d.seeds_needed is None else str(d.seeds_needed))
             lines.append(f"| {cell} | {r['figure']} | {d.mean_b:.3g} | {d.mean_a:.3g} | {d.difference:+.3g} ± "
                          f"{d.ci95:.2g} | {rel} | {d.p:.2g} | {need} |")
     text = (f"Each cell against its baseline ({', '.join(sorted({b for r in results for b in r['baseline']}))} "

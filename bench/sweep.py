@@ -59,6 +59,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
+from bench.compare import mean_and_var  # noqa: E402
 from broker_free_sim import scenario as scenario_mod  # noqa: E402
 from broker_free_sim.validation import ScenarioError  # noqa: E402
 from runtime import cli  # noqa: E402
@@ -211,7 +212,7 @@ def figures(summary: dict) -> dict:
             "rounds": summary["messages"]["sent"] / (ticks * robots) if ticks else None,
             "kbit_s": _mean([link["kbit_s"] for link in summary["messages"]["links"].values()]),
             "missed": missed_share(summary),
-            "generations_run": (summary.get("generations") or {}).get("mean"),
+            "generations_run": summary["generations"]["mean"] if "generations" in summary else None,
             **safety_figures(summary.get("safety"))}
 
 
@@ -250,9 +251,8 @@ def interval(values) -> tuple[float, float | None]:
         return math.nan, None
     if x.size < 2:
         return float(x.mean()), None
-    if np.all(x == x[0]):  # equal values: no spread (the float sum would leave ~1e-15 of it)
-        return float(x[0]), 0.0
-    return float(x.mean()), float(t.ppf(0.975, x.size - 1) * x.std(ddof=1) / math.sqrt(x.size))
+    mean, var = mean_and_var(x)
+    return mean, float(t.ppf(0.975, x.size - 1) * math.sqrt(var) / math.sqrt(x.size))
 
 
 def aggregate(axes, points, rows) -> list[dict]:
