@@ -17,9 +17,10 @@ import numpy as np
 from agents import cpso
 from agents.problem import JointProblem, as_plans, joint_swarm_costs, robot_costs_and_states
 from agents.solvers import default_starts, minimise_joint, shift_joint
+from broker_free_sim.controllers import CONTROLLERS as REGISTRY
 from broker_free_sim.messages import Control, Telemetry
 
-CONTROLLERS = ("central-pso", "central-opt")
+CONTROLLERS = tuple(name for name, r in REGISTRY.items() if not r.distributed)  # central-pso, central-opt
 
 
 @dataclass
@@ -80,41 +81,29 @@ class CentralController:
         self.rng = np.random.default_rng(np.random.SeedSequence(scenario.seed, spawn_key=(2**31 + 1,)))
         self.previous: np.ndarray | None = None
 
-    def control_step(self, tick: int, poses, speeds=None) -> tuple[np.ndarray, dict]:
-        """The joint plan (M, D) for the robots' true poses (and speeds) at `tick`, and what
-        the solver reports of it (Telemetry's fields: best_cost per iteration or
-        generation, iterations, grad_norm, compute_s)."""
+    def team_step(self, tick: int, poses, speeds=None) -> list:
+        """The step's messages for the robots' true poses (and speeds) at `tick`: a Control
+        per robot (its part of the joint plan) and the solver's Telemetry (best_cost per
+        iteration or generation, iterations, grad_norm, compute_s), as each robot's agent
+        would send them."""
         t0 = time.perf_counter()
         pr = JointProblem.from_scenario(self.scenario, tick, poses, speeds)
         if self.kind == "central-opt":
             sol = minimise_joint(pr, default_starts(pr, self.previous, self.rng))
-            plans, report = sol.plans, {"best_cost": np.array([sol.cost]), "iterations": sol.total_iterations,
-                                        "grad_norm": sol.grad_norm}
+            plans, best_cost, iterations, grad_norm = sol.plans, np.array([sol.cost]), sol.total_iterations, sol.grad_norm
         else:
             res = central_pso_step(pr, self.previous, self.rng, self.scenario.swarm)
-            plans, report = res.plans, {"best_cost": res.history, "iterations": len(res.history),
-                                        "grad_norm": math.nan}
+            plans, best_cost, iterations, grad_norm = res.plans, res.history, len(res.history), math.nan
         self.previous = plans
-        report["compute_s"] = time.perf_counter() - t0
-        return plans, report
-
-    def team_step(self, tick: int, poses, speeds=None) -> list:
-        """The step's messages: a Control per robot (its part of the joint plan) and the
-        solver's Telemetry, as each robot's agent would send them."""
-        plans, report = self.control_step(tick, poses, speeds)
-        problem = JointProblem.from_scenario(self.scenario, tick, poses, speeds)
+        compute_s = time.perf_counter() - t0
+        plans = as_plans(pr, plans)
+        costs, states = robot_costs_and_states(pr, plans)
+        h = pr.plan_size // 2
         out = []
-        for j, (v, omega, plan, cost, predictions) in enumerate(controls(problem, plans)):
-            out.append(Control(j, tick, v, omega, plan, cost, predictions))
-            out.append(Telemetry(j, tick, report["best_cost"], np.full(len(report["best_cost"]), np.nan),
-                                 report["compute_s"], iterations=report["iterations"], grad_norm=report["grad_norm"]))
+        for j, nb in enumerate(pr.neighbours):
+            predictions = states[list(nb), :, :2].reshape(len(nb), pr.horizon, 2)
+            out.append(Control(j, tick, float(plans[j, 0]), float(plans[j, h]), plans[j].copy(), float(costs[j]),
+                               predictions))
+            out.append(Telemetry(j, tick, best_cost, np.full(len(best_cost), np.nan), compute_s,
+                                 iterations=iterations, grad_norm=grad_norm))
         return out
-
-
-def controls(problem: JointProblem, plans) -> list[tuple[float, float, np.ndarray, float, np.ndarray]]:
-    """Per robot: (v, omega, plan, J_j, neighbours' predicted positions (n, N, 2)) of a joint plan."""
-    plans = as_plans(problem, plans)
-    costs, states = robot_costs_and_states(problem, plans)
-    h = problem.plan_size // 2
-    return [(float(plans[j, 0]), float(plans[j, h]), plans[j].copy(), float(costs[j]),
-             states[list(nb), :, :2].reshape(len(nb), problem.horizon, 2)) for j, nb in enumerate(problem.neighbours)]

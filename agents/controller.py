@@ -74,10 +74,10 @@ def warm_up(scenario: Scenario) -> None:
     compiles on disk, so later processes only load it."""
     from dataclasses import replace  # noqa: PLC0415
 
+    table, _, key = CONTROLLERS[scenario.controller].rounds.partition(".")  # its rounds: 2 of them
+    params = {name: {**p, key: 2} if name == table else p for name, p in scenario.params.items()}
     sc = replace(scenario, swarm=replace(scenario.swarm, particles=4, generations=2, exchange_every=1),
-                 params={name: {**p, **{k: 2 for k in p if k in ("iterations", "steps")}}
-                         for name, p in scenario.params.items()},
-                 network=replace(scenario.network, mode="sync", compute_budget=None))
+                 params=params, network=replace(scenario.network, mode="sync", compute_budget=None))
     controller = create(sc, 0)
     run_steps({0: controller.control_step(State(0, 0, 0.0, np.asarray(sc.initial_poses[0], float)))},
               lambda bests: {0: []})
@@ -120,7 +120,8 @@ class DistributedController:
         self.last_costs = np.zeros(0)
         self.last_spreads = np.zeros(0)
         self.compute_s = 0.0
-        self._pose = np.zeros(3)
+        self._pose = np.zeros(3)  # the step's pose and reference over the horizon (N, 3)
+        self._ref = np.zeros((0, 3))
 
     # -- what a controller implements ------------------------------------------------
     def begin(self, tick: int, pose: np.ndarray, ref: np.ndarray, warm: np.ndarray) -> None:
@@ -182,6 +183,15 @@ class DistributedController:
         return (coupling(ref, self.P, self.Q, nb_states, self.nb_offsets, self.nb_shifts >= 0),
                 keep_clear_of(nb_states, self.nb_shifts, self.sensed, self.sensed_nb, self.keep))
 
+    def robot_problem(self):
+        """Robot j's own MPC problem (agents/solvers.py RobotProblem: J_j with its exact
+        gradient) against the neighbours' plans held now, the rest of the step fixed."""
+        from agents.solvers import RobotProblem  # noqa: PLC0415 -- only the controllers that solve load it
+        terms, others = self.context(self._ref)
+        b = self.bounds
+        return RobotProblem(self._pose, self._ref, self.offset, terms, others, self.obstacles, self.keep,
+                            self.scenario.mpc.prediction_dt, b.lo, b.hi)
+
     def predictions(self) -> np.ndarray:
         """The neighbours' predicted positions (n, N, 2) the last round was made against;
         NaN for a neighbour no longer predicted (its plan aged out)."""
@@ -208,7 +218,7 @@ class DistributedController:
             self._set_shift(k)
         self.sense(state)
         pose = self._pose = np.array(state.pose, dtype=float)
-        ref = sc.reference.poses(tick * sc.dt + self.horizon_times)
+        ref = self._ref = sc.reference.poses(tick * sc.dt + self.horizon_times)
         warm = shift_plan(self.plan) if tick > 0 else self.plan.copy()
         self.compute_s = time.perf_counter() - t0
         self.receive((yield self._best(0, pose, warm, np.nan)))

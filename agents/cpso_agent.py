@@ -24,7 +24,6 @@ class CPSOAgent(DistributedController):
                         for g in range(1, sw.generations + 1)]  # floats: a numpy scalar costs more to pass
         self.swarm: cpso.SwarmState | None = None
         self._r = np.empty(0)
-        self._ref = np.empty((0, 3))
 
     def begin(self, tick, pose, ref, warm) -> None:
         b = self.bounds
@@ -34,7 +33,6 @@ class CPSOAgent(DistributedController):
             seeds = [warm] + self.neighbour_seeds(tick)
         self.swarm = cpso.initial_swarm(seeds, b.lo, b.hi, self.scenario.swarm.particles, self.rng)
         self._r = np.empty((2,) + self.swarm.x.shape)
-        self._ref = ref
         # the kernel's arguments that stay the same objects through the step (the neighbours'
         # arrays are updated in place), gathered once rather than looked up every generation
         sw = self.scenario.swarm

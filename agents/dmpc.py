@@ -25,7 +25,8 @@ from __future__ import annotations
 import numpy as np
 
 from agents.controller import DistributedController
-from agents.solvers import RobotProblem, solve_robot
+from agents.problem import projected_gradient_norm
+from agents.solvers import solve_robot
 
 
 class DMPCAgent(DistributedController):
@@ -34,26 +35,14 @@ class DMPCAgent(DistributedController):
         self.relaxation = scenario.params["dmpc"]["relaxation"]
         self.u = self.plan.copy()
         self.cost = 0.0
-        self._ref = np.empty((0, 3))
-        self.solver_iterations = 0
-
-    def problem(self) -> RobotProblem:
-        """J_j against the neighbours' plans held now, the rest of the step fixed."""
-        terms, others = self.context(self._ref)
-        b = self.bounds
-        return RobotProblem(self._pose, self._ref, self.offset, terms, others, self.obstacles, self.keep,
-                            self.scenario.mpc.prediction_dt, b.lo, b.hi)
 
     def begin(self, tick, pose, ref, warm) -> None:
-        self._ref = ref
         self.u = np.clip(warm, self.bounds.lo, self.bounds.hi)
-        self.solver_iterations = 0
 
     def round(self, r: int, last: int) -> tuple[float, float]:
         """A damped best response: returns J_j of the new plan and the step's length."""
-        problem = self.problem()
-        best, _, iterations = solve_robot(problem, [self.u])
-        self.solver_iterations += iterations
+        problem = self.robot_problem()
+        best, _, _ = solve_robot(problem, [self.u])
         step = self.relaxation * (best - self.u)
         self.u = self.u + step
         self.cost = problem.cost(self.u)
@@ -64,6 +53,7 @@ class DMPCAgent(DistributedController):
 
     def report(self, tick: int) -> dict:
         out = super().report(tick)
-        _, g = self.problem().cost_and_grad(self.u)
-        out["grad_norm"] = float(np.max(np.abs(self.u - np.clip(self.u - g, self.bounds.lo, self.bounds.hi))))
+        problem = self.robot_problem()
+        _, g = problem.cost_and_grad(self.u)
+        out["grad_norm"] = projected_gradient_norm(problem, self.u, g)
         return out

@@ -15,28 +15,23 @@ from __future__ import annotations
 import numpy as np
 
 from agents.controller import DistributedController
-from agents.solvers import RobotProblem
 
 
 class GradientAgent(DistributedController):
     def __init__(self, scenario, robot: int):
         super().__init__(scenario, robot)
         self.step_size = scenario.params["gradient"]["step_size"]
-        self.u, self.cost, self._ref = self.plan.copy(), 0.0, np.empty((0, 3))
+        self.u, self.cost = self.plan.copy(), 0.0
 
     def begin(self, tick, pose, ref, warm) -> None:
         """Start the step from the warm start: the last plan shifted by one input."""
-        self._ref, self.u = ref, np.clip(warm, self.bounds.lo, self.bounds.hi)
+        self.u = np.clip(warm, self.bounds.lo, self.bounds.hi)
 
     def round(self, r: int, last: int) -> tuple[float, float]:
         """One projected gradient step against the neighbours' plans held now; returns the
         cost before the step and the step's length."""
-        terms, others = self.context(self._ref)
-        b = self.bounds
-        problem = RobotProblem(self._pose, self._ref, self.offset, terms, others, self.obstacles, self.keep,
-                               self.scenario.mpc.prediction_dt, b.lo, b.hi)
-        self.cost, grad = problem.cost_and_grad(self.u)
-        moved = np.clip(self.u - self.step_size * grad, b.lo, b.hi)
+        self.cost, grad = self.robot_problem().cost_and_grad(self.u)
+        moved = np.clip(self.u - self.step_size * grad, self.bounds.lo, self.bounds.hi)
         step, self.u = moved - self.u, moved
         return self.cost, float(np.sqrt(np.mean(step ** 2)))
 

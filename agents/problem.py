@@ -190,7 +190,7 @@ def _keep_clear_cost(pos, own_w, pairs, tracks, track_owner, obstacles, keep, ou
     each robot from its tracks, clearance of each robot from every obstacle; the own terms
     weighted by own_w. With a grad of pos's shape, its gradient w.r.t. pos is added."""
     reach, w_sep, w_clr = keep[0], keep[1], keep[2]
-    if keep[3] <= 0.0:
+    if reach <= 0.0 and w_clr <= 0.0:  # no term keeps anything clear
         return
     m, n, _, n_p = pos.shape
     with_grad = grad.size > 0
@@ -288,9 +288,8 @@ def _joint_costs(xs, poses, dt, ref, offsets, own_w, pairs, wp, wq, tracks, trac
 
 
 @njit(cache=True)
-def _cost_grad(plans, poses, dt, ref, offsets, own_w, pairs, wp, wq, tracks, track_owner, obstacles, keep, mask,
-               grad):
-    """Cost of the joint plan (M, D) and its exact gradient for the robots in mask, into grad.
+def _cost_grad(plans, poses, dt, ref, offsets, own_w, pairs, wp, wq, tracks, track_owner, obstacles, keep, grad):
+    """Cost of the joint plan (M, D) and its exact gradient, into grad.
 
     Reverse mode through eq. 4: the adjoints of x and y are the sums of the later
     states' cost gradients (de/dx = de/dy = de/dtheta = -1 for the errors; the hinges'
@@ -310,8 +309,6 @@ def _cost_grad(plans, poses, dt, ref, offsets, own_w, pairs, wp, wq, tracks, tra
     _keep_clear_cost(pos, own_w, pairs, tracks, track_owner, obstacles, keep, total, gp)
     grad[:] = 0.0
     for j in range(m):
-        if not mask[j]:
-            continue
         lx = 0.0
         ly = 0.0
         lt = 0.0
@@ -345,25 +342,11 @@ def robot_costs_and_states(problem: JointProblem, plans) -> tuple[np.ndarray, np
                             pr.safety, pr.tracks, pr.track_owner)
 
 
-def cost_and_grad(problem: JointProblem, x, potential: bool = False, mask=None,
-                  own_w=None, pairs=None) -> tuple[float, np.ndarray]:
-    """S = sum_j J_j (or the potential Phi) of the joint plan x and its exact gradient (M, D)
-    for the robots in mask (default all). own_w and pairs replace S's or Phi's (a best
-    response: one robot's own terms and its pairs)."""
-    pr = problem
-    plans = as_plans(pr, x)
-    args = list(pr.kernel_args(potential))
-    if own_w is not None:
-        args[4], args[5] = np.asarray(own_w, float), _pairs(pairs)
-    mask = np.ones(pr.robots, np.bool_) if mask is None else np.asarray(mask, np.bool_)
-    grad = np.empty_like(plans)
-    return _cost_grad(plans, *args, mask, grad), grad
-
-
 def team_cost_and_grad(problem: JointProblem, x, potential: bool = False) -> tuple[float, np.ndarray]:
     """S = sum_j J_j (or the potential Phi) of the flat joint plan x (M*D,) and its exact gradient (M*D,)."""
-    f, g = cost_and_grad(problem, x, potential)
-    return f, g.ravel()
+    plans = as_plans(problem, x)
+    grad = np.empty_like(plans)
+    return _cost_grad(plans, *problem.kernel_args(potential), grad), grad.ravel()
 
 
 def team_cost(problem: JointProblem, x, potential: bool = False) -> float:

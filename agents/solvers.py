@@ -50,12 +50,11 @@ def minimise_joint(problem: JointProblem, starts: Sequence, potential: bool = Fa
     """
     pr = problem
     args = pr.kernel_args(potential)
-    mask = np.ones(pr.robots, np.bool_)
     shape = (pr.robots, pr.plan_size)
 
     def fun(x):
         grad = np.empty(shape)
-        f = _cost_grad(x.reshape(shape), *args, mask, grad)
+        f = _cost_grad(x.reshape(shape), *args, grad)
         return f, grad.reshape(-1)
 
     best, best_i, total, tried = None, 0, 0, 0
