@@ -59,7 +59,7 @@ def coupling(ref, weights_p, weights_q, nb_states, nb_offsets, nb_active):
 
 
 NO_OTHERS = np.zeros((0, 1, 2))
-NO_KEEP = np.zeros(4)  # safety.Safety.kernel_weights of a run without avoidance
+NO_KEEP = np.zeros(3)  # safety.Safety.kernel_weights of a run without avoidance
 
 
 @njit(cache=True, inline="always")
@@ -82,7 +82,7 @@ def swarm_cost_into(pose, plans, dt, ref, offset, terms, others, obstacles, keep
     """J_j of every plan in plans (D, P) into out (P,): rollout and cost in one pass.
 
     terms: the Coupling of the neighbours; others (n, N, 2): the predicted positions of the robots to keep clear of; obstacles
-    (n, 6) and keep (4,): safety.Safety.kernel_obstacles() and kernel_weights(). The loops
+    (n, 6) and keep (3,): safety.Safety.kernel_obstacles() and kernel_weights(). The loops
     over particles are innermost and branch-free so that they vectorise.
     """
     d, n_particles = plans.shape
@@ -127,8 +127,9 @@ def swarm_cost_into(pose, plans, dt, ref, offset, terms, others, obstacles, keep
 def keep_clear_of(nb_states, nb_shifts, sensed, sensed_nb, keep):
     """The predicted positions (n, N, 2) a robot keeps clear of: each neighbour's from its
     usable plan, and each sensed robot's constant-velocity track (n_s, N, 2) unless it is a
-    neighbour with a usable plan (sensed_nb: its neighbour index, -1 for none). None while
-    the cost keeps robots apart in no way (keep[0], the separation's reach, is 0)."""
+    neighbour with a usable plan (sensed_nb: its neighbour index, -1 for none). None (an
+    empty array) while the cost keeps robots apart in no way (keep[0], the separation's
+    reach, is 0)."""
     n_states = nb_states.shape[1]
     if keep[0] <= 0.0:
         return np.zeros((0, n_states, 2))
@@ -168,7 +169,7 @@ def swarm_cost(pose, plans, dt, ref, offset, weights_p, weights_q, nb_states, nb
 
 
 def _kernel_safety(safety) -> tuple[np.ndarray, np.ndarray]:
-    if safety is None or not safety.active:
+    if safety is None:  # no avoidance (the weights of an inactive Safety are zeros as well)
         return np.zeros((0, 6)), NO_KEEP
     return safety.kernel_obstacles(), safety.kernel_weights()
 
@@ -210,12 +211,9 @@ def _robot_costs(poses, plans, dt, ref, offsets, nb_index, nb_ptr, weights_p, we
     for j in range(m):
         nb = nb_index[nb_ptr[j]:nb_ptr[j + 1]]
         terms = coupling(ref, weights_p, weights_q, states[nb], offsets[nb], np.ones(len(nb), np.bool_))
-        own = np.flatnonzero(track_owner == j)
-        others = np.empty((len(nb) + len(own), n_states, 2))
-        for i in range(len(nb)):
-            others[i] = states[nb[i], :, :2]
-        for i in range(len(own)):
-            others[len(nb) + i] = tracks[own[i]]
+        own = np.flatnonzero(track_owner == j)  # every neighbour's plan is the one it follows; its own tracks
+        others = keep_clear_of(states[nb], np.zeros(len(nb), np.int64), tracks[own], np.full(len(own), -1, np.int64),
+                               keep)
         swarm_cost_into(poses[j], plans[j].copy().reshape(d, 1), dt, ref, offsets[j], terms, others, obstacles,
                         keep, out)
         costs[j] = out[0]

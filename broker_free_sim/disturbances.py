@@ -26,7 +26,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from broker_free_sim.validation import ScenarioError, Table
+from broker_free_sim.validation import Table
 
 # spawn keys of the plant's draws, apart from the robots' (their ids) and the others of a run
 PROCESS, MEASUREMENT, SENSING, GAINS = 2**31 + 10, 2**31 + 11, 2**31 + 12, 2**31 + 13
@@ -57,12 +57,10 @@ def parse(t: Table) -> Disturbances:
     out = Disturbances(
         process_noise=t.vector("process_noise", d.process_noise, 2, lo=0.0),
         measurement_noise=t.vector("measurement_noise", d.measurement_noise, 2, lo=0.0),
-        mismatch=t.number("mismatch", d.mismatch, lo=0.0, hi=1.0),
+        mismatch=t.number("mismatch", d.mismatch, lo=0.0, hi=1.0, hi_open=True, why=" (a gain of 1 - m must stay > 0)"),
         rate_limit=None if rate is None else t.vector("rate_limit", rate, 2, lo=0.0, lo_open=True),
         input_delay=t.number("input_delay", d.input_delay, lo=0, hi=1000, integer=True),
     )
-    if out.mismatch >= 1.0:
-        raise ScenarioError(t.name("mismatch"), out.mismatch, "a number >= 0 and < 1 (a gain of 1 - m must stay > 0)")
     t.close()
     return out
 

@@ -122,7 +122,7 @@ class State:
     TOPIC: ClassVar[str] = "state"
 
     def key(self) -> str:
-        return f"state/{self.robot}"
+        return f"{self.TOPIC}/{self.robot}"
 
 
 @dataclass(frozen=True, slots=True)
@@ -141,7 +141,7 @@ class Best:
     TOPIC: ClassVar[str] = "best"
 
     def key(self) -> str:
-        return f"best/{self.robot}"
+        return f"{self.TOPIC}/{self.robot}"
 
 
 @dataclass(frozen=True, slots=True)
@@ -162,7 +162,7 @@ class Control:
     TOPIC: ClassVar[str] = "control"
 
     def key(self) -> str:
-        return f"control/{self.robot}"
+        return f"{self.TOPIC}/{self.robot}"
 
 
 @dataclass(frozen=True, slots=True)
@@ -211,7 +211,7 @@ class Telemetry:
     TOPIC: ClassVar[str] = "telemetry"
 
     def key(self) -> str:
-        return f"telemetry/{self.robot}"
+        return f"{self.TOPIC}/{self.robot}"
 
 
 @dataclass(frozen=True, slots=True)
@@ -254,7 +254,7 @@ class TickRecord:
     TOPIC: ClassVar[str] = "record"
 
     def key(self) -> str:
-        return "record"
+        return self.TOPIC
 
 
 KINDS = {cls.__name__.lower(): cls for cls in (State, Best, Control, Telemetry, TickRecord)}

@@ -114,8 +114,6 @@ def rollout(pose, plans, dt) -> np.ndarray:
 def shift_plan(plan: np.ndarray, steps: int = 1) -> np.ndarray:
     """Warm start: drop the first `steps` inputs of each channel and repeat the last one."""
     h = plan.shape[0] // 2
-    if steps == 0:
-        return plan.copy()
     v, w = plan[:h], plan[h:]
     n = min(steps, h - 1)
     return np.concatenate([v[n:], np.repeat(v[-1:], n), w[n:], np.repeat(w[-1:], n)])

@@ -77,10 +77,10 @@ class Safety:
         return np.ascontiguousarray(np.column_stack([o[:, 0:2], e, inv, o[:, 4] + self.radius + self.clearance]))
 
     def kernel_weights(self) -> np.ndarray:
-        """(4,) for the cost kernels: separation reach and weight, clearance weight, and 1
-        if any term is on (0: the kernels skip them)."""
+        """(3,) for the cost kernels: separation reach and weight, clearance weight (a reach
+        or clearance weight of 0: the kernels skip that term)."""
         return np.array([self.min_separation if self.separating else 0.0, self.separation_weight,
-                         self.clearance_weight if self.clearing else 0.0, 1.0 if self.active else 0.0])
+                         self.clearance_weight if self.clearing else 0.0])
 
     def to_dict(self) -> dict:
         return {"radius": self.radius, "obstacles": len(self.obstacles), "avoid": self.avoid,

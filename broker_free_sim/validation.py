@@ -34,14 +34,16 @@ class Table:
     def table(self, key) -> "Table":
         return Table(self.get(key, {}), self.name(key))
 
-    def number(self, key, default, lo=-math.inf, hi=math.inf, lo_open=False, integer=False):
+    def number(self, key, default, lo=-math.inf, hi=math.inf, lo_open=False, integer=False, hi_open=False,
+               why=""):
+        """A number in [lo, hi] (open at lo or hi as asked); `why` follows the range in the error."""
         v = self.get(key, default)
-        kind = "an integer" if integer else "a number"
+        expected = ("an integer" if integer else "a number") + _range_text(lo, hi, lo_open, hi_open) + why
         ok_type = isinstance(v, int) if integer else isinstance(v, (int, float))
         if isinstance(v, bool) or not ok_type or (not integer and not math.isfinite(v)):
-            raise ScenarioError(self.name(key), v, kind + _range_text(lo, hi, lo_open))
-        if v < lo or v > hi or (lo_open and v == lo):
-            raise ScenarioError(self.name(key), v, kind + _range_text(lo, hi, lo_open))
+            raise ScenarioError(self.name(key), v, expected)
+        if v < lo or v > hi or (lo_open and v == lo) or (hi_open and v == hi):
+            raise ScenarioError(self.name(key), v, expected)
         return v if integer else float(v)
 
     def flag(self, key, default):
@@ -88,12 +90,12 @@ def finite(x):
     return isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x)
 
 
-def _range_text(lo, hi, lo_open):
+def _range_text(lo, hi, lo_open, hi_open=False):
     parts = []
     if lo != -math.inf:
         parts.append(f"{'>' if lo_open else '>='} {lo:g}")
     if hi != math.inf:
-        parts.append(f"<= {hi:g}")
+        parts.append(f"{'<' if hi_open else '<='} {hi:g}")
     return (" " + " and ".join(parts)) if parts else ""
 
 
