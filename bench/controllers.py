@@ -83,8 +83,7 @@ def run_one(source: dict, out: str) -> dict:
                 "rounds": m["sent"] / per_step if per_step else None,
                 "kB": 1e-3 * m["bytes"] / per_step if per_step else None,  # over all of a robot's links
                 "step_ms": s["step_time_ms"]["median"], "t": cols["t"].tolist(),
-                "gaps": {k: cols[k].tolist() for k in GAPS},
-                "gap_summary": {k: s.get(k) for k in GAPS}}
+                "gaps": {k: cols[k].tolist() for k in GAPS}}
     except Exception as e:  # reported in the row; the others go on
         return {"status": "failed", "error": f"{type(e).__name__}: {e}"}
 
@@ -120,11 +119,9 @@ def main(argv=None) -> int:
                 for cond, cov in conds:
                     for seed in a.seeds:
                         sc = scenario_mod.load(name, {"duration": a.duration, "seed": seed, "gap_every": a.gap_every,
-                                                      **VARIANTS[variant][1]})
+                                                      **VARIANTS[variant][1], **cov})
                         if not sc.distributed and any(v for v in cov.values()):
                             continue  # one solver for the team has no links
-                        sc = scenario_mod.load(name, {"duration": a.duration, "seed": seed, "gap_every": a.gap_every,
-                                                      **VARIANTS[variant][1], **cov})
                         jobs[(name, variant, cond, seed)] = sc.source
     except ScenarioError as e:
         print(f"{PROG}: error: {e}", file=sys.stderr)
@@ -177,9 +174,8 @@ def write_outputs(out: Path, a, conds, rows: dict) -> None:
                 ok = [rows[k] for s in a.seeds if (k := (n, v, c, s)) in rows and rows[k]["status"] == "ok"]
                 if not ok:
                     continue
-                cells = [_pm(*interval([r[k] for r in ok])) if any(r[k] is not None for r in ok) else "-"
+                cells = [_percent(interval([r[k] for r in ok])) if k == "nash_gap" else _pm(*interval([r[k] for r in ok]))
                          for k in FIGURES]
-                cells[FIGURES.index("nash_gap")] = _percent(interval([r["nash_gap"] for r in ok]))
                 lines.append(f"| {n} | {VARIANTS[v][0]} | {c} | " + " | ".join(cells) + " |")
     (out / "controllers.md").write_text("\n".join(lines) + "\n")
     plot_gaps(out / "gaps.png", a, conds[0][0], rows)

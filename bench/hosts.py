@@ -352,10 +352,11 @@ def observe(run_id: str, scenario_args: list[str], credentials: Path, connect: l
 def observer_argv(run: HostRun, host: str, seconds: float, out: Path) -> list[str]:
     """Start `observe` in `host`'s namespace, with the logger's credentials from the plan of
     `host` (a paper-scenario run whose hosts file places the logger there, not started)."""
+    from runtime.credentials import credentials_file  # noqa: PLC0415
     from runtime.hosts import load, mesh  # noqa: PLC0415
     endpoints = [p.listen for p in mesh(load(run.work / "hosts.toml", 3)) if p.role != "logger"]
     spec = json.dumps({"run_id": run.run_id, "args": run.args, "connect": endpoints, "out": str(out),
-                       "credentials": str(run.work / "plan" / host / "logger.json"), "seconds": seconds})
+                       "credentials": str(run.work / "plan" / host / credentials_file("logger")), "seconds": seconds})
     return run.lab.argv(host, PYTHON, str(Path(__file__).resolve()), "observe", spec)
 
 
@@ -477,7 +478,7 @@ def bench_bandwidth(rates: list[float], duration: float) -> None:
             equal = (run.out / "metrics.csv").read_text() == lockstep_csv
             link = s["messages"]["links"]["2->0"]
             ticks = s["ticks"]
-            model = inprocess(Path(tmp) / f"m{rate}", *args, *(["--bandwidth", f"{rate:g}"] if rate else []))
+            model = lockstep if rate is None else inprocess(Path(tmp) / f"m{rate}", *args, "--bandwidth", f"{rate:g}")
             ml = model["messages"]
             best_bytes = link["bytes"] / link["sent"]
             out_b, in_b = q["out"]["bytes"] / ticks, q["in"]["bytes"] / ticks
