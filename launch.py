@@ -105,25 +105,21 @@ def make_credentials(parser, args, sc) -> int:
     args.make_credentials.mkdir(parents=True, exist_ok=True)
     roles = credentials.roles(sc.robots)
     for role, c in certificates.make(args.run_id, roles).items():
-        c.save(args.make_credentials / credentials_file(role))
+        c.save(args.make_credentials / credentials.credentials_file(role))
     print(f"launch.py: credentials of run {args.run_id} for {', '.join(roles)} in {args.make_credentials}/ "
           "(mode 0600: copy each role's file to its machine only)")
     return 0
 
 
-def credentials_file(role: str) -> str:
-    return role.replace(":", "-") + ".json"
-
 
 def run_inprocess(parser, sc, out: Path, quiet: bool, record) -> int:
-    from runtime.inprocess import run_inprocess
+    from runtime.inprocess import central_faults, run_inprocess
     from runtime.signals import Shutdown, shutdown_on_signals
     if sc.network.mode != "sync":
         parser.error(f"{sc.network.mode} mode runs on the wall clock: drop --inprocess (in-process runs are in "
                      "simulated time, sync mode)")
-    if not sc.distributed and (sc.network.kill or sc.network.restart or not sc.network.faults.is_null):
-        parser.error(f"controller {sc.controller}: one solver for the whole team has no links and no agents to "
-                     "fail; faults, --kill and --restart need a distributed controller (cpso, dmpc, ...)")
+    if (why := central_faults(sc)) is not None:
+        parser.error(why)
     try:
         with shutdown_on_signals():  # Ctrl-C and SIGTERM: stop after writing the completed ticks
             run_inprocess(sc, out, quiet=quiet, record=record)

@@ -15,7 +15,6 @@ not waited for, nor, for the rest of the tick, one whose wait timed out.
 
 from __future__ import annotations
 
-import logging
 import math
 import time
 
@@ -26,8 +25,6 @@ from broker_free_sim.messages import Best, State
 from broker_free_sim.timing import Timing
 from runtime.memory import peak_rss_mb
 from runtime.node import MAX_WAIT_S, Liveliness, Message, Node
-
-log = logging.getLogger("formation-mpc")
 
 
 class AgentProcess:
@@ -131,10 +128,8 @@ class AgentProcess:
         self.node.take_until(self.take_in, lambda: newer() or "plant" not in self.node.alive,
                              expect=f"state/{self.robot}")
         if not newer() and after_tick < self.node.scenario.ticks - 1:
-            log.warning("agent %d: the plant is gone after tick %d of %d; waiting up to %g s for it to come back",
-                        self.robot, after_tick, self.node.scenario.ticks, self.plant_timeout)
-            self.node.take_until(self.take_in, newer, time.monotonic() + self.plant_timeout,
-                                 expect=f"state/{self.robot}")
+            self.node.wait_for_return("plant", f"agent {self.robot}", after_tick, self.plant_timeout, self.take_in,
+                                      newer, expect=f"state/{self.robot}")
         return self.state if newer() else None
 
     # -- the agent's life -----------------------------------------------------------------

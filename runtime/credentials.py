@@ -95,7 +95,9 @@ def roles(robots: int, logger: bool = True) -> list[str]:
     return ["plant"] + [f"agent:{j}" for j in range(robots)] + (["logger"] if logger else [])
 
 
-# ---------------------------------------------------------------- making them
+def credentials_file(role: str) -> str:
+    """The file name of a role's credentials: agent:<j> as agent-<j>.json (no ':' in a file name)."""
+    return role.replace(":", "-") + ".json"
 
 
 # ---------------------------------------------------------------- access control

@@ -35,6 +35,8 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from runtime.cli import FLAGS
+from runtime.credentials import credentials_file
+from runtime.credentials import roles as roles_of_run
 from runtime.roles import parse_role
 
 DEFAULT_PORT = 7447
@@ -127,7 +129,7 @@ def parse(raw: dict, robots: int, where: str = "hosts file") -> list[Host]:
                 raise bad(f"{field}.port", f"{address}:{p} is taken by host {ports[address, p]!r}")
             ports[address, p] = name
         hosts.append(Host(name, address, tuple(roles), port))
-    missing = [r for r in ["plant"] + [f"agent:{j}" for j in range(robots)] if r not in placed]
+    missing = [r for r in roles_of_run(robots, logger=False) if r not in placed]
     if missing:
         raise bad("roles", f"{', '.join(missing)} placed on no host (every role but the logger must be)")
     return hosts
@@ -177,10 +179,6 @@ def scenario_argv(scenario, args) -> list[str]:
         else:
             argv += [f"--{f.name}", value if isinstance(value, str) else repr(value)]
     return argv
-
-
-def credentials_file(role: str) -> str:
-    return role.replace(":", "-") + ".json"
 
 
 def role_command(p: Placement, run_id: str, scenario_args: list[str], extra: list[str]) -> str:
@@ -276,7 +274,7 @@ def plan_main(parser, args, sc) -> int:
     out = args.out or Path(f"hosts-{args.run_id}")
     roles = [r for h in hosts for r in h.roles]
     scripts = write_plan(hosts, args.run_id, scenario_argv(args.scenario, args), out, make(args.run_id, roles),
-                         None if args.ready_timeout == 30.0 else args.ready_timeout,
+                         None if args.ready_timeout == parser.get_default("ready_timeout") else args.ready_timeout,
                          None if args.record is None else str(args.record))
     print(f"launch.py: run {args.run_id}: copy each folder of {out}/ to its host only (it holds the roles' "
           "credentials), then run there, from the project's folder:")

@@ -28,6 +28,15 @@ from runtime.cli import Progress, summary_table
 from runtime.memory import peak_rss_mb
 
 
+def central_faults(sc) -> str | None:
+    """Why the scenario cannot run (faults or failures on a team controller), or None."""
+    net = sc.network
+    if sc.distributed or not (net.kill or net.restart or not net.faults.is_null):
+        return None
+    return (f"controller {sc.controller}: one solver for the whole team has no links and no agents to fail; "
+            "faults, --kill and --restart need a distributed controller (cpso, dmpc, ...)")
+
+
 class InProcessRun:
     def __init__(self, scenario: Scenario, bus: LocalBus | None = None, stream_to: Path | None = None):
         net = scenario.network
@@ -44,9 +53,8 @@ class InProcessRun:
         self.step_times: list[float] = []
         self.timing = Timing(scenario)
         self.inbox = [self.new_inbox(j) for j in range(len(self.agents))]
-        if self.central is not None and (net.kill or net.restart or not net.faults.is_null):
-            raise ValueError(f"controller {scenario.controller}: one controller for all robots has no links and "
-                             "no agents to fail; faults, kills and restarts need the cpso controller")
+        if (why := central_faults(scenario)) is not None:
+            raise ValueError(why)
         self.states: dict = {}
         self.controls: dict = {}
         self.receivers = [[j for j in range(scenario.robots) if i in scenario.neighbours[j]]

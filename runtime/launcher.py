@@ -131,11 +131,12 @@ class Launch:
                     return 1
 
     def watch_logger(self) -> None:
-        """Note the logger's peak memory while it runs (its high-water mark only grows)."""
+        """Note the logger's peak memory while it runs (its high-water mark only grows, and
+        is gone with the process)."""
         logger = self.procs.get("logger")
         peak = None if logger is None else peak_rss_mb(logger.pid)
         if peak is not None:
-            self.logger_peak_mb = max(peak, self.logger_peak_mb or 0.0)
+            self.logger_peak_mb = peak
 
     def report(self, role: str, p: mp.Process) -> None:
         print(f"launch.py: {role} (pid {p.pid}) ended unexpectedly: {describe_exit(p.exitcode)}; "
@@ -191,7 +192,7 @@ def run_distributed(scenario, out_dir: Path, quiet: bool = False, record: Path |
         summary_path.write_text(json.dumps(summary, indent=2) + "\n")
         from viz.plots import make_plots_or_warn
         make_plots_or_warn(out_dir)
-    if summary_path.exists() and not quiet:
-        print(summary_table(json.loads(summary_path.read_text())))
-        print(f"  outputs in {out_dir}")
+        if not quiet:
+            print(summary_table(summary))
+            print(f"  outputs in {out_dir}")
     return status

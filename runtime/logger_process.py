@@ -8,30 +8,12 @@ agent goes is logged as lost only once the plant's next tick shows the run went 
 from __future__ import annotations
 
 import json
-import logging
 import time
 from pathlib import Path
 
 from broker_free_sim.messages import TickRecord
 from runtime.node import Liveliness, Message, Node
 from viz.recorder import Recorder
-
-console = logging.getLogger("formation-mpc")  # stderr, beside the recording
-
-
-def plant_back(node: Node, log, recorder: Recorder, timeout: float) -> bool:
-    """The plant went before the run's last tick: most often a cut link (across machines the
-    lease runs out on both sides), and the plant comes back with the link. Wait for it, at
-    most `timeout`, as the agents do; say so in the recording either way."""
-    tick = recorder.last_tick
-    text = f"the plant is gone after tick {tick}; waiting up to {timeout:g} s for it to come back"
-    console.warning("logger: %s", text)
-    recorder.warn(text, tick)
-    node.take_until(log, lambda: "plant" in node.alive, time.monotonic() + timeout)
-    back = "plant" in node.alive
-    recorder.info(f"the plant is back after tick {tick}" if back else
-                  f"the plant did not come back within {timeout:g} s: the recording ends at tick {tick}", recorder.last_tick)
-    return back
 
 
 def run_logger(scenario, run_id: str, listen, connect, ready_timeout: float, record: Path,
@@ -41,7 +23,6 @@ def run_logger(scenario, run_id: str, listen, connect, ready_timeout: float, rec
     lost: dict[str, int] = {}  # robots whose token went, and the tick then: a loss only if the run goes on
     unheard: set[str] = set()  # robots whose tokens went with the plant's: the logger's own link, not theirs
     running = False  # from the run's start on, agents that come and go are logged
-    cut_off = False  # the plant is gone mid-run: tokens that go now went with the logger's link
 
     def log(ev):
         if isinstance(ev, Message):
@@ -57,7 +38,7 @@ def run_logger(scenario, run_id: str, listen, connect, ready_timeout: float, rec
                     unheard.discard(ev.name)
                 elif lost.pop(ev.name, None) is not None or recorder.last_tick > 0:  # back, or late: not a start-up join
                     recorder.info(f"robot {ev.name} joined at tick {recorder.last_tick}")
-            elif cut_off:
+            elif "plant" not in node.alive:  # gone with the plant's: the logger's own link, or the run's end
                 unheard.add(ev.name)
             else:  # at the end of a run, or on Ctrl-C, every agent goes: no tick follows, no warning
                 lost[ev.name] = recorder.last_tick
@@ -78,10 +59,12 @@ def run_logger(scenario, run_id: str, listen, connect, ready_timeout: float, rec
                     break
                 unheard.update(lost)  # lost with the plant: the logger cannot tell who else was
                 lost.clear()
-                cut_off = True
-                if not plant_back(node, log, recorder, ready_timeout):
+                tick = recorder.last_tick
+                recorder.warn(f"the plant is gone after tick {tick}; waiting up to {ready_timeout:g} s for it", tick)
+                if not node.wait_for_return("plant", "logger", tick, ready_timeout, log):
+                    recorder.info(f"the plant did not come back within {ready_timeout:g} s: the recording ends here")
                     break
-                cut_off = False
+                recorder.info(f"the plant is back after tick {tick}")
             if node.rejects.count:
                 recorder.warn(f"logger rejected {node.rejects.count} malformed message(s)")
     finally:

@@ -123,6 +123,16 @@ class Node:
         spent, self.spent = self.spent, dict.fromkeys(self.spent, 0.0)
         return spent
 
+    def wait_for_return(self, name: str, who: str, tick: int, timeout: float, handle: Callable,
+                        done: Callable[[], bool] | None = None, expect: str | None = None) -> bool:
+        """Peer `name` went before the run's last tick (`who` last heard of tick `tick`):
+        most often a cut link (across machines the lease runs out on both sides), and the
+        peer comes back with the link. Say so, then hand the events to handle(event) until
+        done() (default: its token is back), at most `timeout` s; whether it came back."""
+        log.warning("%s: the %s is gone after tick %d of %d; waiting up to %g s for it to come back",
+                    who, name, tick, self.scenario.ticks, timeout)
+        return self.take_until(handle, done or (lambda: name in self.alive), time.monotonic() + timeout, expect)
+
     def wait_for_peers(self, names, timeout: float, handle: Callable | None = None) -> None:
         """Block until every name in `names` has a liveliness token, or raise PeersMissing;
         the events meanwhile go to handle(event)."""

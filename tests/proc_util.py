@@ -10,6 +10,8 @@ import sys
 import time
 from pathlib import Path
 
+from runtime.credentials import credentials_file
+
 ROOT = Path(__file__).resolve().parent.parent
 PYTHON = sys.executable
 
@@ -77,7 +79,7 @@ def start_roles(roles, run_id: str, args, out: Path, credentials: Path | None) -
     eps = [f"{scheme}/127.0.0.1:{port}" for port in free_ports(len(roles))]
     procs = []
     for i, role in enumerate(roles):
-        auth = ["--insecure"] if credentials is None else ["--credentials", credentials / (role.replace(":", "-") + ".json")]
+        auth = ["--insecure"] if credentials is None else ["--credentials", credentials / credentials_file(role)]
         connect = ["--connect", *eps[:i]] if i else []
         procs.append(launch(*args, "--role", role, "--run-id", run_id, "--listen", eps[i], *connect, *auth,
                             "--quiet", "--no-record", "--out", out))
