@@ -14,7 +14,8 @@ import sys
 import numpy as np
 import pytest
 
-from bench.hosts import EXACT, SMALL, THREE_HOSTS, HostRun, Lab, cut_and_rejoin, inprocess, namespaces_unavailable
+from bench.hosts import (EXACT, SMALL, THREE_HOSTS, HostRun, Lab, cut_and_rejoin, events, inprocess,
+                         namespaces_unavailable)
 from runtime import hosts
 from tests.proc_util import ROOT, metrics
 
@@ -184,7 +185,7 @@ def test_hosts_real_link_cut_is_survived_and_reported(tmp_path, labs):
     assert status == {"a": 0, "b": 0, "c": 0}, run.logs()
     s = run.summary()
     assert s["ticks"] == 900
-    ev = [(e["robot"], e["event"], e["tick"]) for e in s["agent_events"]]
+    ev = events(s)
     assert [(r, e) for r, e, _ in ev] == [(2, "lost"), (2, "joined")], ev  # no other robot was lost
     lost, joined = ev[0][2], ev[-1][2]
     assert cut["rows_at_cut"] <= lost < joined < 900

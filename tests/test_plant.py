@@ -20,17 +20,17 @@ def control(j, tick, v, omega, n=18):
 
 def run_plant(ticks=20, **ov):
     plant = Plant(scenario.load(None, ov))
-    states, records = [], []
+    states = []
     for k in range(ticks):
         states.append(plant.states())
-        records.append(plant.advance({j: control(j, k, 0.5, 0.2 * (j - 1)) for j in range(3)}))
-    return plant, states, records
+        plant.advance({j: control(j, k, 0.5, 0.2 * (j - 1)) for j in range(3)})
+    return plant, states
 
 
 def test_noise_and_mismatch_are_keyed_by_seed_robot_and_tick():
     noisy = {"plant.process_noise": [0.01, 0.02], "plant.measurement_noise": [0.03, 0.04], "plant.mismatch": 0.2}
     a, b, c = run_plant(**noisy), run_plant(**noisy), run_plant(**noisy, seed=1)
-    for (pa, sa, ra), (pb, sb, rb) in ((a, b), (a, c)):
+    for (pa, sa), (pb, sb) in ((a, b), (a, c)):
         same = np.array_equal(pa.poses, pb.poses) and all(
             np.array_equal(x.pose, y.pose) for s1, s2 in zip(sa, sb) for x, y in zip(s1, s2))
         assert same == (pb is b[0])

@@ -39,7 +39,7 @@ def test_the_keep_clear_terms_by_hand():
     assert swarm_cost(pose, plan[None], 0.1, ref, np.zeros(2), [0, 0, 0], [0, 0, 0], [], [], off, standing)[0] == 0
 
 
-def crowded_problem(potential_pairs=True):
+def crowded_problem():
     """Three robots close together, one far robot sensed by robot 0 only, an obstacle among them."""
     sc = scenario.load(None, {"robots.count": 4, "graph.kind": "chain", "robots.radius": 0.06,
                               "safety.sense_radius": 0.5, "safety.separation_weight": 50.0,

@@ -132,8 +132,6 @@ def test_welch_difference_by_hand():
     error is sqrt(5/12 + 5/3) = 1.4434, the Welch-Satterthwaite degrees of freedom
     (25/12)^2 / ((5/12)^2 / 3 + (5/3)^2 / 3) = 4.4118, t = 2.5 / 1.4434 = 1.7321; with the
     same spreads 7 seeds a side make the difference significant (6 do not)."""
-    import math
-
     from scipy.stats import t, ttest_ind
 
     from bench.compare import seeds_needed, welch
@@ -159,7 +157,7 @@ def test_compare_reads_a_sweep_and_names_a_bad_baseline(tmp_path, capsys):
             for seed, v in enumerate(values):
                 w.writerow([drop, seed, "ok", v, v, v, 1.0, "", ""])
     assert compare.main([str(tmp_path), "--baseline", "drop=0.0", "--figures", "e_F"]) == 0
-    rows = {r["cell"]: r for r in csv.DictReader(open(tmp_path / "compare.csv"))}
+    rows = {r["cell"]: r for r in read_csv(tmp_path / "compare.csv")}
     assert set(rows) == {"drop=0.3", "drop=0.6"} and float(rows["drop=0.3"]["difference"]) == pytest.approx(1.0)
     assert float(rows["drop=0.3"]["p"]) < 0.05 < float(rows["drop=0.6"]["p"])
     assert "| drop=0.3 | e_F | 1 | 2 | +1 ± " in (tmp_path / "compare.md").read_text()
