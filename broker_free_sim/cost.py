@@ -169,7 +169,7 @@ def swarm_cost(pose, plans, dt, ref, offset, weights_p, weights_q, nb_states, nb
 
 
 def _kernel_safety(safety) -> tuple[np.ndarray, np.ndarray]:
-    if safety is None:  # no avoidance (the weights of an inactive Safety are zeros as well)
+    if safety is None or not safety.active:  # the kernels skip every term; building the arrays costs 10 us
         return np.zeros((0, 6)), NO_KEEP
     return safety.kernel_obstacles(), safety.kernel_weights()
 
