@@ -35,6 +35,11 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--record", type=Path, default=None,
                    help="Rerun recording to write (default: run.rrd in the output folder)")
     r.add_argument("--no-record", action="store_true", help="write no Rerun recording")
+    r.add_argument("--bag", action="store_true",
+                   help="also write a ROS 2 bag of the run (rosbag2 folder OUT/bag: metadata.yaml and MCAP; poses, "
+                        "inputs, reference, tf, markers, metrics and events in simulated time, with /clock), made "
+                        "from the output folder after the run; `python -m viz.bag RUN_DIR` does the same later "
+                        "(see docs/ros2.md)")
     d = p.add_argument_group("distributed roles (one process by hand, e.g. on another machine)")
     d.add_argument("--role", help="plant, logger or agent:<j>: run only this role")
     d.add_argument("--run-id", help="the run's id: every role of one run must share it")
@@ -73,12 +78,18 @@ def main(argv=None) -> int:
     except ScenarioError as e:
         print(f"launch.py: error: {cli.describe(e, args)}", file=sys.stderr)
         return 2
+    if args.bag and (args.role or args.make_credentials or args.plan_hosts):
+        parser.error("--bag goes with a whole run (in-process or distributed); for one role's share of a run, "
+                     "export the plant's output folder afterwards: python -m viz.bag OUT")
     if args.make_credentials:
         return make_credentials(parser, args, sc)
     if args.plan_hosts:
         from runtime.hosts import plan_main
         return plan_main(parser, args, sc)
     out = args.out or cli.default_out_dir(sc.name)
+    if args.bag and (out / "bag").exists():
+        parser.error(f"--bag: {out / 'bag'} exists already (a bag is never overwritten): remove it or choose "
+                     "another --out")
     record = None if args.no_record else (args.record or out / "run.rrd")
     warning = cli.budget_warning(sc)
     if warning and args.role in (None, "plant"):
@@ -89,13 +100,29 @@ def main(argv=None) -> int:
     if args.role:
         return run_one_role(parser, args, sc, out, record)
     if args.inprocess:
-        return run_inprocess(parser, sc, out, args.quiet, record)
+        return then_bag(args, out, run_inprocess(parser, sc, out, args.quiet, record))
     if not sc.distributed:
         parser.error(f"controller {sc.controller} is one solver for the whole team, not one process per robot: "
                      "run it with --inprocess")
     from runtime.launcher import run_distributed
-    return run_distributed(sc, out, quiet=args.quiet, record=record, ready_timeout=args.ready_timeout,
-                           insecure=args.insecure)
+    return then_bag(args, out, run_distributed(sc, out, quiet=args.quiet, record=record,
+                                               ready_timeout=args.ready_timeout, insecure=args.insecure))
+
+
+def then_bag(args, out: Path, status: int) -> int:
+    """After a run that ended well, --bag's ROS 2 bag from its output folder (unless the run wrote one)."""
+    if not args.bag or status != 0 or (out / "bag" / "metadata.yaml").exists():
+        return status
+    from viz.bag import export_run
+    from viz.plots import RunDirError
+    try:
+        bag = export_run(out, out / "bag")
+    except RunDirError as e:
+        print(f"launch.py: error: --bag: {e}", file=sys.stderr)
+        return 1
+    if not args.quiet:
+        print(f"  ROS 2 bag in {bag}")
+    return status
 
 
 def make_credentials(parser, args, sc) -> int:
