@@ -95,8 +95,10 @@ class Inbox:
 
     # -- out to the agent -------------------------------------------------------------
     def take(self, stamp, now: int) -> list[Best]:
-        """The bests arrived by `now`, for the agent at its round `stamp`; counts a miss for
-        each neighbour with nothing newer than it had."""
+        """The bests arrived by `now`, for the agent at its round `stamp`, each newer than
+        every best of its sender handed out before (one overtaken by a newer on the link,
+        by jitter, is superseded: the agent keeps the newest anyway); counts a miss for each
+        neighbour with nothing newer than it had."""
         self.arrive(now)
         out = []
         for k, ready in enumerate(self.ready):
@@ -104,12 +106,12 @@ class Inbox:
             for m in ready:
                 if (m.tick, m.generation) > newest:
                     newest = (m.tick, m.generation)
+                    out.append(m)
             if newest == self.used[k]:
                 self.missed[k] += 1
             else:
                 self.used[k] = newest
             if ready:
-                out.extend(ready)
                 self.ready[k] = []
         return out
 

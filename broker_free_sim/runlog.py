@@ -96,7 +96,7 @@ class RunLog:
     def link_prediction_errors(self) -> dict:
         """Per link "i->j": the mean over the ticks of its prediction error, in metres."""
         links = [(i, j) for j, nb in enumerate(self.scenario.neighbours) for i in nb]
-        errors = np.array(self.link_errors).reshape(-1, len(links))
+        errors = np.array(self.link_errors, float).reshape(len(self.link_errors), len(links))  # a team of one: no links
         return {f"{i}->{j}": _nanmean(errors[:, n]) for n, (i, j) in sorted(enumerate(links), key=lambda e: e[1])}
 
 

@@ -2,9 +2,19 @@
 
 from __future__ import annotations
 
+import os
+
 import pytest
+from hypothesis import Phase, settings
 
 from broker_free_sim import scenario
+
+# Hypothesis (tests/test_properties.py): the same examples every run, bounded, no deadline on
+# a loaded machine; HYPOTHESIS_PROFILE=thorough draws ten times as many, at random.
+settings.register_profile("ci", derandomize=True, deadline=None, database=None, print_blob=True,
+                          phases=(Phase.explicit, Phase.generate, Phase.shrink))  # no explain: minutes on a failure
+settings.register_profile("thorough", deadline=None, max_examples=1000)
+settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "ci"))
 
 
 @pytest.fixture

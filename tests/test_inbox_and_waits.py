@@ -29,8 +29,9 @@ def best(robot, tick, generation, seq, final=False):
 
 def test_reordered_arrivals_are_handed_over_in_arrival_order_and_the_newest_counts():
     """Jitter of up to 3 ms on a 0.5 ms pace reorders robot 1's bests: the inbox hands each
-    over once it has arrived, in the order of arrival, and a round is fresh only if a best
-    newer than any handed over before came in."""
+    over once it has arrived, in the order of arrival, unless a newer one was handed over
+    before it (it is superseded: nothing older than a best handed out is ever handed out),
+    and a round is fresh only if a best newer than any handed over before came in."""
     faults = parse_faults({"jitter": 0.003}, None, 2)
     sc = scenario.load(None, {"robots.count": 2, "graph.kind": "complete"})
     t = Timing(sc)
@@ -48,7 +49,10 @@ def test_reordered_arrivals_are_handed_over_in_arrival_order_and_the_newest_coun
         handed += got
         fresh += bool(got) and max(got) > newest
         newest = max([newest, *got])
-    assert sorted(handed) == list(range(10)) and handed != list(range(10))  # all of them, reordered
+    by_arrival = sorted(range(10), key=lambda x: (arrival[x], x))
+    records = [x for i, x in enumerate(by_arrival) if all(x > y for y in by_arrival[:i])]
+    assert handed == records and handed[-1] == 9  # each newer than all before it, up to the newest
+    assert len(handed) < 10  # the links reordered some: those overtaken were superseded
     assert inbox.missed == [20 - fresh]
 
 
