@@ -29,8 +29,9 @@ def _peer(idx, n, neighbours, endpoints, rounds, run_id, results, pingpong, cred
     from broker_free_sim.timing import Timing
     from runtime.node import Message, Node
 
-    # one tick of up to 100,000 generations of 1 ns each: round r at r ns of simulated time
-    sc = scenario.load(None, {"robots.count": n, "graph.kind": "complete", "swarm.generations": 100_000,
+    # one tick of up to 50,000 generations of 1 ns each (a telemetry of more would not fit
+    # LIMITS.message_bytes): round r at r ns of simulated time
+    sc = scenario.load(None, {"robots.count": n, "graph.kind": "complete", "swarm.generations": 50_000,
                               "network.generation_time": 1e-9})
     with Node(sc, run_id, endpoints[idx], endpoints[:idx], credentials) as node:
         bus = node.bus
@@ -126,8 +127,8 @@ def main(argv=None) -> int:
     p.add_argument("--graph", default="complete", choices=("complete", "ring"))
     p.add_argument("--insecure", action="store_true", help="plain TCP, no access control (as launch.py --insecure)")
     a = p.parse_args(argv)
-    if a.peers < 2 or a.rounds < 1:
-        p.error("--peers >= 2 and --rounds >= 1")
+    if a.peers < 2 or not 1 <= a.rounds <= 49_000:
+        p.error("--peers >= 2 and 1 <= --rounds <= 49000 (one tick of 50,000 generations, the warm-up included)")
     one_way = measure(2, a.rounds, pingpong=True, insecure=a.insecure)
     round_s = measure(a.peers, a.rounds, a.graph, insecure=a.insecure)
     print(f"one-way latency (half round trip, median): {one_way * 1e6:.0f} us")

@@ -24,17 +24,17 @@ import msgpack
 import numpy as np
 
 from broker_free_sim.messages import KINDS, SCHEMA_VERSION, Best, Bool, Floats, Int, Ints, Plan, Pose, Real
+from broker_free_sim.validation import LIMITS
 
-MAX_MESSAGE_BYTES = 1 << 20
-MAX_ARRAY_LEN = 1 << 16
+MAX_MESSAGE_BYTES = LIMITS.message_bytes  # the limits are declared in validation.LIMITS
+MAX_ARRAY_LEN = LIMITS.array_len
 _HEADER = ("schema", "kind")
 _F8, _I8 = "<f8", "<i8"  # the wire's dtypes: every float array, every int array
 _F8_DTYPE, _I8_DTYPE = np.dtype(_F8), np.dtype(_I8)
 _NATIVE = {_F8: np.dtype(np.float64), _I8: np.dtype(np.int64)}
 _I64_MAX = 2**63 - 1
 _BOUND_TOL = 1e-9  # slack on the plan and input bounds: a clipped value may sit a rounding error outside
-_MAX_STR = 256  # kinds, dtype strings and keys are short
-_MAX_CONTAINER = 32  # no map in the schema has more keys, no list more items (arrays travel as bin)
+_MAX_STR = LIMITS.string  # kinds, dtype strings and keys are short
 _KIND_OF = {cls: kind for kind, cls in KINDS.items()}
 
 
@@ -66,6 +66,10 @@ _ENCODE = {Int: int, Real: float, Bool: bool, Floats: _farr, Pose: _farr, Plan: 
 _FIELDS = {cls: tuple((f.name, f.metadata["spec"]) for f in fields(cls)) for cls in KINDS.values()}
 _ENCODERS = {cls: tuple((name, _ENCODE[type(s)]) for name, s in specs) for cls, specs in _FIELDS.items()}
 assert not {name for specs in _FIELDS.values() for name, _ in specs} & set(_HEADER), "a field named like a header key"
+# no map in the schema has more keys, no list more items (arrays travel as bin)
+_MAX_CONTAINER = max(len(specs) for specs in _FIELDS.values()) + len(_HEADER)
+# msgpack's own limits, as the limits they are
+_UNPACK_LIMITS = {"max_str_len": "string", "max_bin_len": "message_bytes"}
 
 
 def encode(msg) -> bytes:
@@ -138,7 +142,7 @@ def _f8_vector(x, n: int) -> np.ndarray | None:
 
 def _array(x, name: str, dtype: str, shape: tuple) -> np.ndarray:
     """A writable native copy of an array triple of `dtype`; shape entries are ints, or
-    (None, max) for any length up to max."""
+    (None, max, limit) for any length up to max, the value of that limit."""
     if type(x) is not list or len(x) != 3:
         raise DecodeError(f"{name}: not a [dtype, shape, bytes] array")
     dt, dims, buf = x
@@ -150,7 +154,7 @@ def _array(x, name: str, dtype: str, shape: tuple) -> np.ndarray:
     for got, want in zip(dims, shape):
         ok = type(got) is int and (0 <= got <= want[1] if type(want) is tuple else got == want)
         if not ok:
-            shown = tuple(f"<={w[1]}" if type(w) is tuple else w for w in shape)
+            shown = tuple(f"<={w[1]} ({w[2]})" if type(w) is tuple else w for w in shape)
             raise DecodeError(f"{name}: shape {_show(dims)} does not match {shown}")
         n *= got
     if type(buf) is not bytes:
@@ -178,6 +182,10 @@ class Decoder:
             raise ValueError("Decoder limits: robots, generations, particles >= 1; an even "
                              f"plan_len >= 2; positive bounds; got {robots}, {plan_len}, "
                              f"{generations}, {particles}, {v_max}, {omega_max}")
+        for name, value in (("robots", robots), ("horizon", plan_len // 2 + 1), ("generations", generations),
+                            ("particles", particles)):
+            if value > getattr(LIMITS, name):
+                raise ValueError(f"Decoder limits: {name} {value} exceeds {LIMITS.text(name)}")
         if neighbours is None:
             neighbours = tuple(tuple(i for i in range(robots) if i != j) for j in range(robots))
         self.neighbour_counts = [len(n) for n in neighbours]
@@ -208,6 +216,9 @@ class Decoder:
         except DecodeError:
             raise
         except (ValueError, TypeError, KeyError, IndexError, OverflowError, msgpack.UnpackException) as e:
+            hit = next((limit for key, limit in _UNPACK_LIMITS.items() if key in str(e)), None)
+            if hit is not None:
+                raise DecodeError(f"undecodable: {_show(str(e))}: over {LIMITS.text(hit)}") from None
             raise DecodeError(f"undecodable: {type(e).__name__}: {_show(str(e))}") from None
 
     def try_decode(self, data, rejects: "RejectLog", key: str = ""):
@@ -221,7 +232,7 @@ class Decoder:
     def _decode(self, data, key):
         size = len(data) if type(data) is bytes else memoryview(data).nbytes
         if size > MAX_MESSAGE_BYTES:
-            raise DecodeError(f"message of {size} bytes exceeds {MAX_MESSAGE_BYTES}")
+            raise DecodeError(f"message of {size} bytes exceeds {LIMITS.text('message_bytes')}")
         d = msgpack.unpackb(data, raw=False, strict_map_key=True, ext_hook=_reject_ext, max_ext_len=0,
                             max_str_len=_MAX_STR, max_bin_len=MAX_MESSAGE_BYTES,
                             max_array_len=_MAX_CONTAINER, max_map_len=_MAX_CONTAINER)
@@ -332,13 +343,13 @@ class Decoder:
         return check
 
     def _dim(self, d, done):
-        """A shape entry of a spec for _array: an exact length, or (None, max)."""
+        """A shape entry of a spec for _array: an exact length, or (None, max, the limit's name)."""
         if d is None:
-            return (None, MAX_ARRAY_LEN)
+            return (None, MAX_ARRAY_LEN, "array_len")
         if type(d) is int:
             return d
         if d.startswith("<="):
-            return (None, self.limits[d[2:]])
+            return (None, self.limits[d[2:]], d[2:])
         if d.startswith("="):
             return len(done[d[1:]])
         if d == "neighbours_of_robot":
@@ -346,11 +357,44 @@ class Decoder:
         return self.limits[d]
 
 
+    def largest(self) -> dict[str, int]:
+        """Per kind, the bytes of its largest message under these limits: every array at its
+        longest (an unsized list of robot ids: every other robot), every int at its widest.
+        Arrays no limit of the run sizes (a tick's contacts) count empty: they are capped by
+        `array_len` on their own."""
+        out = {}
+        for kind, cls in KINDS.items():
+            done = {}
+            for name, s in _FIELDS[cls]:
+                if type(s) is Int:
+                    done[name] = self.robots - 1 if s.below else self.limits[s.upto] if s.upto else _I64_MAX
+                elif type(s) in (Real, Bool):
+                    done[name] = False if type(s) is Bool else 0.0
+                elif type(s) is Pose:
+                    done[name] = np.zeros(3)
+                elif type(s) is Plan:
+                    done[name] = np.zeros(self.plan_len)
+                else:
+                    shape = []
+                    for d in s.shape:
+                        if d is None:
+                            d = self.robots - 1 if getattr(s, "robot_ids", False) else 0
+                        elif d == "neighbours_of_robot":
+                            d = max(self.neighbour_counts)
+                        else:
+                            d = self._dim(d, done)
+                        shape.append(d[1] if type(d) is tuple else d)
+                    done[name] = np.zeros(shape, np.float64 if type(s) is Floats else np.int64)
+            out[kind] = len(encode(cls(**done)))
+        return out
+
+
 class RejectLog:
     """Counts rejected messages; warns through `logging` at most once per `interval_s`.
 
     The first rejection warns at once; later ones within the interval are counted and
-    reported, with the latest reason, by the first rejection after it (or by `flush`).
+    reported, with the latest reason and the count per key, by the first rejection after
+    it (or by `flush`). `by_key`: every rejection's count per key, since the start.
     """
 
     def __init__(self, logger: logging.Logger | None = None, interval_s: float = 1.0,
@@ -360,12 +404,17 @@ class RejectLog:
         self.count = 0  # all rejections
         self.pending = 0  # rejections not yet reported
         self.latest = ""
+        self.by_key: dict[str, int] = {}
+        self._pending_by_key: dict[str, int] = {}
         self._last_line: float | None = None
 
     def reject(self, reason: str, key: str = "") -> None:
         self.count += 1
         self.pending += 1
         self.latest = f"{key}: {reason}" if key else reason
+        if len(self.by_key) < 4 * _MAX_CONTAINER or key in self.by_key:  # keys are a run's own: few; bounded anyway
+            self.by_key[key] = self.by_key.get(key, 0) + 1
+            self._pending_by_key[key] = self._pending_by_key.get(key, 0) + 1
         now = self.clock()
         if self._last_line is None or now - self._last_line >= self.interval_s:
             self._emit(now)
@@ -376,6 +425,7 @@ class RejectLog:
             self._emit(self.clock())
 
     def _emit(self, now: float) -> None:
-        self.logger.warning("rejected %d message(s) since the last report (%d in all); latest: %s",
-                            self.pending, self.count, self.latest)
-        self.pending, self._last_line = 0, now
+        keys = ", ".join(f"{k or '?'} {n}" for k, n in sorted(self._pending_by_key.items()))
+        self.logger.warning("rejected %d message(s) since the last report (%d in all), by key: %s; latest: %s",
+                            self.pending, self.count, keys, self.latest)
+        self.pending, self._last_line, self._pending_by_key = 0, now, {}

@@ -20,7 +20,7 @@ from broker_free_sim import faults as faults_mod
 from broker_free_sim import formation, reference
 from broker_free_sim import safety as safety_mod
 from broker_free_sim.reference import Reference
-from broker_free_sim.validation import ScenarioError, Table, finite as _finite
+from broker_free_sim.validation import LIMITS, ScenarioError, Table, finite as _finite
 
 SCENARIO_DIR = Path(__file__).resolve().parent.parent / "scenarios"
 DEFAULT_SCENARIO = SCENARIO_DIR / "paper_triangle.toml"
@@ -168,6 +168,9 @@ def read_tables(path=None, _seen=()) -> dict:
     if not path.exists() and (SCENARIO_DIR / f"{path}.toml").exists():
         path = SCENARIO_DIR / f"{path}.toml"  # a bare scenario name
     try:
+        if path.stat().st_size > LIMITS.scenario_bytes:
+            raise ScenarioError("file", str(path), f"a file of at most {LIMITS.scenario_bytes} bytes "
+                                f"({LIMITS.text('scenario_bytes')})")
         raw = tomllib.loads(path.read_text())
     except (FileNotFoundError, IsADirectoryError):
         raise ScenarioError("file", str(path), "an existing TOML file or a name in scenarios/") from None
@@ -245,7 +248,7 @@ def from_dict(raw: dict) -> Scenario:
     controller = top.choice("controller", Scenario.controller, CONTROLLERS)
     gap_every = top.number("gap_every", Scenario.gap_every, lo=0, hi=1_000_000, integer=True)
     rt = top.table("robots")
-    count = rt.number("count", 3, lo=1, hi=256, integer=True)
+    count = rt.number("count", 3, lo=1, integer=True, limit="robots")
     safety = safety_mod.parse(rt, top.get("obstacles", None), top.table("safety"))
     offsets, formation_name = _formation(top.table("formation"), count)
     ref = _reference(top.table("reference"))
@@ -261,13 +264,37 @@ def from_dict(raw: dict) -> Scenario:
     top.close()
     for arr in (poses, offsets):
         arr.setflags(write=False)
-    return Scenario(name=name, seed=seed, duration=duration, dt=dt, initial_poses=poses,
-                    offsets=offsets, neighbours=neighbours, reference=ref, mpc=mpc, swarm=swarm,
-                    network=network, recording=recording, safety=safety, plant=plant, description=description,
-                    controller=controller,
-                    params=params,
-                    gap_every=gap_every, formation_name=formation_name,
-                    graph_name=graph_name, source=raw)
+    sc = Scenario(name=name, seed=seed, duration=duration, dt=dt, initial_poses=poses,
+                  offsets=offsets, neighbours=neighbours, reference=ref, mpc=mpc, swarm=swarm,
+                  network=network, recording=recording, safety=safety, plant=plant, description=description,
+                  controller=controller,
+                  params=params,
+                  gap_every=gap_every, formation_name=formation_name,
+                  graph_name=graph_name, source=raw)
+    _check_message_sizes(sc)
+    return sc
+
+
+# the scenario field that sizes each kind's largest message
+_SIZED_BY = {"state": "robots.count", "best": "mpc.horizon", "control": "mpc.horizon", "tickrecord": "robots.count"}
+
+
+def _check_message_sizes(sc: Scenario) -> None:
+    """Every message the scenario's run sends must fit LIMITS.message_bytes (the decoder
+    refuses a longer one): a ScenarioError naming the field that sizes the one that does not."""
+    from broker_free_sim.codec import Decoder  # noqa: PLC0415 (the codec reads the scenario's limits)
+    sizes = Decoder.for_scenario(sc).largest()
+    for kind, size in sizes.items():
+        if size > LIMITS.message_bytes:
+            if kind == "telemetry":
+                rounds = controllers_mod.CONTROLLERS[sc.controller].rounds or "swarm.generations"
+                field = rounds if sc.rounds >= sc.swarm.particles else "swarm.particles"
+            else:
+                field = _SIZED_BY[kind]
+            value = {"swarm.particles": sc.swarm.particles, "mpc.horizon": sc.mpc.horizon,
+                     "robots.count": sc.robots}.get(field, sc.rounds)
+            raise ScenarioError(field, value, f"a value whose largest {kind} message ({size} bytes) fits "
+                                f"{LIMITS.text('message_bytes')}")
 
 
 def _formation(t: Table, count: int) -> tuple[np.ndarray, str]:
@@ -313,7 +340,7 @@ def _graph(t: Table, count: int):
 def _mpc(t: Table) -> Mpc:
     d = Mpc()
     mpc = Mpc(
-        horizon=t.number("horizon", d.horizon, lo=2, hi=200, integer=True),
+        horizon=t.number("horizon", d.horizon, lo=2, integer=True, limit="horizon"),
         prediction_dt=t.number("prediction_dt", d.prediction_dt, lo=0.0, lo_open=True),
         P=t.vector("P", d.P, 3, lo=0.0),
         Q=t.vector("Q", d.Q, 3, lo=0.0),
@@ -332,12 +359,12 @@ def _swarm(t: Table) -> Swarm:
     d = Swarm()
     inertia = t.vector("inertia", (d.inertia_start, d.inertia_end), 2, lo=0.0)
     swarm = Swarm(
-        particles=t.number("particles", d.particles, lo=1, hi=100_000, integer=True),
-        generations=t.number("generations", d.generations, lo=1, hi=100_000, integer=True),
+        particles=t.number("particles", d.particles, lo=1, integer=True, limit="particles"),
+        generations=t.number("generations", d.generations, lo=1, integer=True, limit="generations"),
         inertia_start=inertia[0], inertia_end=inertia[1],
         c1=t.number("c1", d.c1, lo=0.0), c2=t.number("c2", d.c2, lo=0.0),
         velocity_limit=t.number("velocity_limit", d.velocity_limit, lo=0.0, hi=1.0, lo_open=True),
-        exchange_every=t.number("exchange_every", d.exchange_every, lo=1, hi=100_000, integer=True),
+        exchange_every=t.number("exchange_every", d.exchange_every, lo=1, integer=True, limit="generations"),
         neighbour_seeds=t.choice("neighbour_seeds", d.neighbour_seeds, NEIGHBOUR_SEEDS),
         first_step=t.choice("first_step", d.first_step, FIRST_STEPS),
     )

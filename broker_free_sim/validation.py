@@ -1,11 +1,39 @@
 """Checked access to scenario tables: every field read is typed and range-checked, and
-unknown keys are errors. A bad field raises ScenarioError naming it (exit status 2)."""
+unknown keys are errors. A bad field raises ScenarioError naming it (exit status 2).
+
+`LIMITS`: every hard limit a scenario or a message can hit, declared once here. The loader
+(scenario.py) and the decoder of untrusted bytes (codec.py) both enforce them, and their
+errors name the limit ("the limit robots = 256").
+"""
 
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 
 import numpy as np
+
+
+@dataclass(frozen=True)
+class Limits:
+    """The hard limits of a run. A scenario within them loads only if its largest messages
+    fit `message_bytes` too (scenario.py checks it with the codec's `Decoder.largest`)."""
+
+    robots: int = 256  # robots.count; a robot id on the wire is below the run's count
+    horizon: int = 200  # mpc.horizon N; a plan on the wire has 2 (N - 1) values
+    particles: int = 100_000  # swarm.particles; a telemetry's end points, one per particle at most
+    generations: int = 100_000  # swarm.generations (and every controller's rounds); a telemetry's per-round series
+    string: int = 1024  # characters of a scenario string (name, description, ...); of a msgpack string on the wire
+    scenario_bytes: int = 1 << 20  # a scenario file
+    message_bytes: int = 1 << 20  # an encoded message
+    array_len: int = 1 << 16  # entries of an array whose length no other limit fixes (sensed robots, contacts)
+
+    def text(self, name: str) -> str:
+        """How an error names a limit."""
+        return f"the limit {name} = {getattr(self, name)}"
+
+
+LIMITS = Limits()
 
 
 class ScenarioError(ValueError):
@@ -13,7 +41,10 @@ class ScenarioError(ValueError):
 
     def __init__(self, field_name: str, value, allowed: str):
         self.field = field_name
-        super().__init__(f"scenario field '{field_name}': got {value!r}, expected {allowed}")
+        shown = repr(value)
+        if len(shown) > 120:  # a huge value (a string past its limit) is not echoed whole
+            shown = shown[:100] + f"... ({len(shown)} characters)"
+        super().__init__(f"scenario field '{field_name}': got {shown}, expected {allowed}")
 
 
 class Table:
@@ -35,8 +66,11 @@ class Table:
         return Table(self.get(key, {}), self.name(key))
 
     def number(self, key, default, lo=-math.inf, hi=math.inf, lo_open=False, integer=False, hi_open=False,
-               why=""):
-        """A number in [lo, hi] (open at lo or hi as asked); `why` follows the range in the error."""
+               why="", limit: str | None = None):
+        """A number in [lo, hi] (open at lo or hi as asked); `why` follows the range in the error.
+        `limit`: a name of LIMITS that is hi (and that the error names)."""
+        if limit is not None:
+            hi, why = getattr(LIMITS, limit), f" ({LIMITS.text(limit)}){why}"
         v = self.get(key, default)
         expected = ("an integer" if integer else "a number") + _range_text(lo, hi, lo_open, hi_open) + why
         ok_type = isinstance(v, int) if integer else isinstance(v, (int, float))
@@ -60,8 +94,9 @@ class Table:
 
     def string(self, key, default):
         v = self.get(key, default)
-        if not isinstance(v, str):
-            raise ScenarioError(self.name(key), v, "a string")
+        if not isinstance(v, str) or len(v) > LIMITS.string:
+            raise ScenarioError(self.name(key), v, f"a string of at most {LIMITS.string} characters "
+                                f"({LIMITS.text('string')})")
         return v
 
     def vector(self, key, default, length, lo=-math.inf, lo_open=False):

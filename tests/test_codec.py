@@ -401,6 +401,7 @@ def test_reject_log_warns_at_most_once_per_interval(caplog):
         assert len(caplog.records) == 2 and log.count == 6 and log.pending == 0
         line = caplog.records[1].getMessage()
         assert "rejected 5 message(s)" in line and "(6 in all)" in line and "best/2: wrong run id" in line
+        assert "by key: best/1 4, best/2 1;" in line and log.by_key == {"best/1": 5, "best/2": 1}
         clock.now = 101.5
         log.reject("late one")
         assert len(caplog.records) == 2
