@@ -4,7 +4,6 @@ the mcap library and a CDR decoder of our own."""
 from __future__ import annotations
 
 import math
-import os
 import signal
 import struct
 import subprocess
@@ -28,7 +27,7 @@ from broker_free_sim.model import rollout
 from broker_free_sim.runlog import safety_summary, summary, write_outputs
 from runtime.inprocess import InProcessRun
 from viz import bag as bagmod
-from viz.bag import TYPESTORE, BagWriter, attach_bag, export_run, reindex
+from viz.bag import TYPESTORE, attach_bag, export_run, reindex
 from viz.plots import load_metrics
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -230,7 +229,8 @@ def test_export_from_a_run_folder_gives_the_live_bag_topics_bit_for_bit(run, tmp
     sc, out, _, _ = run
     a, b = export_run(out, tmp_path / "a"), export_run(out, tmp_path / "b")
     for name in ("metadata.yaml", "a.mcap"):  # deterministic: the same bytes twice (the name aside)
-        assert (a / name).read_bytes() == (b / name.replace("a.mcap", "b.mcap")).read_bytes().replace(b"b.mcap", b"a.mcap")
+        twice = (b / name.replace("a.mcap", "b.mcap")).read_bytes().replace(b"b.mcap", b"a.mcap")
+        assert (a / name).read_bytes() == twice
     live, exported = mcap_raw(out / "live"), mcap_raw(a)
     shared = ["/clock", "/reference/pose", "/tf", "/markers", *(f"/robot_{j}/{k}" for j in range(3)
                                                                  for k in ("pose", "cmd_vel")),
@@ -249,8 +249,8 @@ import numpy as np
 from broker_free_sim import scenario
 from viz.bag import BagWriter
 sc = scenario.load(None, {"duration": 3.0})
-w = BagWriter(sc, sys.argv[1], "killed", live=False, flush_ticks=5)
-for k in range(23):  # x = k names the tick; ticks 20-22 are in the chunk still open
+w = BagWriter(sc, sys.argv[1], "killed", live=False, flush_ticks=2)  # chunks smaller than a file buffer
+for k in range(23):  # x = k names the tick; tick 22 is in the chunk still open
     poses = np.array(sc.initial_poses) + [k, 0.0, 0.0]
     w.add_tick(k, poses, np.zeros((3, 2)), sc.reference.poses(k * sc.dt), {"e_T": 0.0, "e_F": 0.0})
 os.kill(os.getpid(), signal.SIGKILL)
@@ -280,13 +280,14 @@ def test_a_killed_writer_leaves_a_bag_readable_up_to_its_last_chunk(tmp_path):
                     channels[record.id] = record.topic
                 elif isinstance(record, Message):
                     raw[channels[record.channel_id]].append((record.log_time, bytes(record.data)))
-    assert pose_ticks(raw["/robot_0/pose"]) == list(range(20))
+    assert pose_ticks(raw["/robot_0/pose"]) == list(range(22))
     counts = reindex(bag)
-    assert counts["/robot_0/pose"] == counts["/clock"] == 20 and counts["/events"] == 1
-    assert {t["topic_metadata"]["name"]: t["message_count"] for t in metadata(bag)["topics_with_message_count"]} == counts
+    assert counts["/robot_0/pose"] == counts["/clock"] == 22 and counts["/events"] == 1
+    listed = metadata(bag)["topics_with_message_count"]
+    assert {t["topic_metadata"]["name"]: t["message_count"] for t in listed} == counts
     topics = rosbags_messages(bag)
-    assert [round(m.pose.position.x) for _, m in topics["/robot_0/pose"]] == list(range(20))
-    assert pose_ticks(mcap_raw(bag)["/robot_0/pose"]) == list(range(20))
+    assert [round(m.pose.position.x) for _, m in topics["/robot_0/pose"]] == list(range(22))
+    assert pose_ticks(mcap_raw(bag)["/robot_0/pose"]) == list(range(22))
 
 
 def test_a_bag_cut_short_is_reindexed_to_its_whole_chunks(run, tmp_path):

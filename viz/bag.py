@@ -224,7 +224,8 @@ class BagWriter:
             self._write(f"/robot_{j}/pose", ns, _pose_stamped(ns, poses[j]))
             self._write(f"/robot_{j}/cmd_vel", ns, T["geometry_msgs/msg/Twist"](
                 linear=_vector(x=inputs[j, 0]), angular=_vector(z=inputs[j, 1])))
-        self._write("/markers", ns, T["visualization_msgs/msg/MarkerArray"](markers=self._markers(ns, poses, reference)))
+        markers = self._markers(ns, poses, reference)
+        self._write("/markers", ns, T["visualization_msgs/msg/MarkerArray"](markers=markers))
         for name in self.figures:
             value = values.get(name, math.nan)
             if value is not None and not math.isnan(value):
@@ -249,7 +250,7 @@ class BagWriter:
         """Close the open chunk and hand it to the file: a process killed after this leaves it readable."""
         if self.closed or self.writer.storage is None:
             return
-        storage = self.writer.storage  # rosbags' MCAP storage (pinned in pyproject.toml): it closes chunks at 1 MiB only
+        storage = self.writer.storage  # rosbags' MCAP storage (its version pinned): it closes chunks at 1 MiB only
         if storage.chunk.bio.tell():
             storage.close_chunk()
         storage.bio.flush()
@@ -343,8 +344,8 @@ class BagWriter:
         m, thin = self.m, 0.1 * self.arrow
         for j in range(m):
             color = _color(self.colors[j])
-            kinds.append(_marker(ns, "bodies", j, marker.CYLINDER, _pose(poses[j]), (self.body, self.body, 0.2 * self.body),
-                                 color))
+            kinds.append(_marker(ns, "bodies", j, marker.CYLINDER, _pose(poses[j]),
+                                 (self.body, self.body, 0.2 * self.body), color))
             kinds.append(_marker(ns, "headings", j, marker.ARROW, _pose(poses[j]), (self.arrow, thin, thin), color))
         still = _pose((0.0, 0.0, 0.0))
         closing = np.arange(m + 1) % m
