@@ -353,8 +353,9 @@ def observer_argv(run: HostRun, host: str, seconds: float, out: Path) -> list[st
     """Start `observe` in `host`'s namespace, with the logger's credentials from the plan of
     `host` (a paper-scenario run whose hosts file places the logger there, not started)."""
     from runtime.credentials import credentials_file  # noqa: PLC0415
-    from runtime.hosts import load, mesh  # noqa: PLC0415
-    endpoints = [p.listen for p in mesh(load(run.work / "hosts.toml", 3)) if p.role != "logger"]
+    from runtime.hosts import load, place  # noqa: PLC0415
+    complete = [[i for i in range(3) if i != j] for j in range(3)]  # the paper's three robots
+    endpoints = [p.listen for p in place(load(run.work / "hosts.toml", 3), complete) if p.role != "logger"]
     spec = json.dumps({"run_id": run.run_id, "args": run.args, "connect": endpoints, "out": str(out),
                        "credentials": str(run.work / "plan" / host / credentials_file("logger")), "seconds": seconds})
     return run.lab.argv(host, PYTHON, str(Path(__file__).resolve()), "observe", spec)

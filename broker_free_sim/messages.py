@@ -194,6 +194,8 @@ class Telemetry:
     decode_s: float = spec(Real(nonneg=True), default=0.0, time_split=True)
     agent_step_s: float = spec(Real(nonneg=True), default=0.0, time_split=True)  # the whole step: state to control
     peak_rss_mb: float = spec(Real(nonneg=True), default=0.0)  # the agent process's peak resident memory so far
+    uss_mb: float = spec(Real(nonneg=True, nan=True), default=math.nan)  # its own memory (private pages): last tick only
+    pss_mb: float = spec(Real(nonneg=True, nan=True), default=math.nan)  # its share of memory (PSS): last tick only
     iterations: int = spec(COUNT, default=0)  # the solver's: generations run (PSO) or L-BFGS-B iterations
     grad_norm: float = spec(Real(nonneg=True, nan=True), default=math.nan)  # projected gradient at the solution
     sent: int = spec(COUNT, default=0)

@@ -180,6 +180,7 @@ class TelemetryLog:
         self.sent_by: dict[int, int] = {}  # robot -> best messages it published
         self.ticks_seen: dict[int, int] = {}  # robot -> last tick reported
         self.peak_rss_mb: dict[int, float] = {}  # robot -> its agent process's peak memory (distributed)
+        self.own_share_mb: dict[int, dict] = {}  # robot -> its agent's USS and PSS at the last tick (distributed)
 
     def add(self, tel) -> None:
         for name, values in self.times.items():
@@ -191,6 +192,8 @@ class TelemetryLog:
         self.ticks_seen[tel.robot] = max(tel.tick, self.ticks_seen.get(tel.robot, -1))
         if tel.peak_rss_mb:
             self.peak_rss_mb[tel.robot] = max(tel.peak_rss_mb, self.peak_rss_mb.get(tel.robot, 0.0))
+        if not math.isnan(tel.pss_mb):
+            self.own_share_mb[tel.robot] = {"uss": round(tel.uss_mb, 1), "pss": round(tel.pss_mb, 1)}
         for k, sender in enumerate(tel.neighbours.tolist()):
             link = self.links.setdefault(f"{sender}->{tel.robot}", dict.fromkeys(LINK_COUNTS + ("max_age",), 0))
             for name in LINK_COUNTS:

@@ -23,7 +23,7 @@ from broker_free_sim.faults import link_model
 from broker_free_sim.inbox import Inbox, telemetry
 from broker_free_sim.messages import Best, State
 from broker_free_sim.timing import Timing
-from runtime.memory import peak_rss_mb
+from runtime.memory import own_share_mb, peak_rss_mb
 from runtime.node import MAX_WAIT_S, Liveliness, Message, Node
 
 
@@ -148,8 +148,10 @@ class AgentProcess:
             step_s = time.monotonic() - t0
             self.await_finals(tick)
             rejected, self.rejected_before = node.rejects.count - self.rejected_before, node.rejects.count
+            share = own_share_mb() if tick == node.scenario.ticks - 1 else None  # once: it costs ~7 ms
+            memory = {} if share is None else {"uss_mb": share["uss"], "pss_mb": share["pss"]}
             node.publish(telemetry(self.agent.report(tick), self.inbox, rejected, wait_s=self.wait_s,
-                                   agent_step_s=step_s, peak_rss_mb=peak_rss_mb(), **node.take_spent()))
+                                   agent_step_s=step_s, peak_rss_mb=peak_rss_mb(), **memory, **node.take_spent()))
 
 
 def run_agent(scenario, robot: int, run_id: str, listen, connect, ready_timeout: float, credentials=None) -> int:

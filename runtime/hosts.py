@@ -11,10 +11,11 @@ the run's credentials and writes, per host, a folder with its roles' credentials
 
 Every role of the scenario (the plant, each agent:<j>) is placed on exactly one host;
 the logger is optional, and best beside the plant (a cut between them stalls the plant:
-plan_main warns). The connect lists form the full mesh that Zenoh peers need
-(peers do not relay for each other): in the order of the file, each role connects to
-every role before it, so each pair is linked once, by the later role, and a role started
-before the ones it connects to retries until they are up.
+plan_main warns). The links follow the graph, as on one machine (runtime/topology.py:
+each agent with the plant, the logger and its neighbours; peers do not relay for each
+other): in the order of the file, each role connects to the roles it links to that come
+before it, so each link is made once, by the later role, and a role started before the
+ones it connects to retries until they are up.
 
 The scripts set ZENOH_RUNTIME (unless it is set) to one app and one tx thread without
 handing Zenoh's receive tasks over to the app thread as runtime/transport.py does. After
@@ -34,6 +35,7 @@ import tomllib
 from dataclasses import dataclass
 from pathlib import Path
 
+from runtime import topology
 from runtime.cli import FLAGS
 from runtime.credentials import credentials_file
 from runtime.credentials import roles as roles_of_run
@@ -148,14 +150,19 @@ def endpoint(scheme: str, address: str, port: int) -> str:
     return f"{scheme}/{host}:{port}"
 
 
-def mesh(hosts: list[Host], scheme: str = "tls") -> list[Placement]:
-    """Every role with its endpoint; in the file's order each connects to all before it."""
-    placements, before = [], []
+def place(hosts: list[Host], neighbours, scheme: str = "tls") -> list[Placement]:
+    """Every role with its endpoint; in the file's order each connects to the roles before
+    it that it links to (runtime/topology.py, for the graph `neighbours`)."""
+    logger = any("logger" in h.roles for h in hosts)
+    linked = topology.peers(neighbours, logger)
+    listen = {role: endpoint(scheme, host.address, host.port + n)
+              for host in hosts for n, role in enumerate(host.roles)}
+    placements, before = [], set()
     for host in hosts:
-        for n, role in enumerate(host.roles):
-            listen = endpoint(scheme, host.address, host.port + n)
-            placements.append(Placement(role, host, listen, tuple(before)))
-            before.append(listen)
+        for role in host.roles:
+            placements.append(Placement(role, host, listen[role],
+                                        tuple(listen[r] for r in linked[role] if r in before)))
+            before.add(role)
     return placements
 
 
@@ -229,10 +236,10 @@ def start_script(host: Host, placements: list[Placement], run_id: str, scenario_
     return "\n".join(lines) + "\n"
 
 
-def write_plan(hosts: list[Host], run_id: str, scenario_args: list[str], out: Path, credentials: dict,
+def write_plan(hosts: list[Host], neighbours, run_id: str, scenario_args: list[str], out: Path, credentials: dict,
                ready_timeout: float | None = None, record: str | None = None) -> dict[str, Path]:
     """Each host's folder in `out` (its start.sh, its roles' credentials, mode 0600); the scripts by host."""
-    placements = mesh(hosts)
+    placements = place(hosts, neighbours)
     has_logger = any(p.role == "logger" for p in placements)
     scripts = {}
     for host in hosts:
@@ -273,7 +280,7 @@ def plan_main(parser, args, sc) -> int:
               f"timeout), and so does the run; put the logger beside the plant", file=sys.stderr)
     out = args.out or Path(f"hosts-{args.run_id}")
     roles = [r for h in hosts for r in h.roles]
-    scripts = write_plan(hosts, args.run_id, scenario_argv(args.scenario, args), out, make(args.run_id, roles),
+    scripts = write_plan(hosts, sc.neighbours, args.run_id, scenario_argv(args.scenario, args), out, make(args.run_id, roles),
                          None if args.ready_timeout == parser.get_default("ready_timeout") else args.ready_timeout,
                          None if args.record is None else str(args.record))
     print(f"launch.py: run {args.run_id}: copy each folder of {out}/ to its host only (it holds the roles' "

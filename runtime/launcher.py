@@ -1,8 +1,9 @@
 """The distributed runtime's supervisor: spawn the plant, one agent per robot and the
 logger as Zenoh peers on 127.0.0.1, watch them, and end them all on every path.
 
-Each child listens on its own free loopback port and connects to the children started
-before it (all pairs linked, no router). The launcher opens no Zenoh session itself.
+Each child listens on its own free loopback port and connects to the roles it links to
+that were started before it (runtime/topology.py: the links follow the graph; no router).
+The launcher opens no Zenoh session itself.
 """
 
 from __future__ import annotations
@@ -18,9 +19,9 @@ import time
 from multiprocessing.connection import wait
 from pathlib import Path
 
-from runtime import credentials
+from runtime import credentials, topology
 from runtime.cli import summary_table
-from runtime.memory import peak_rss_mb
+from runtime.memory import own_share_mb, peak_rss_mb
 from runtime.roles import role_options, run_role, warm_up
 from runtime.signals import Shutdown, install_signal_handlers
 from runtime.transport import configure_zenoh_runtime
@@ -37,6 +38,42 @@ def free_ports(n: int) -> list[int]:
     finally:
         for s in socks:
             s.close()
+
+
+def fork_server() -> mp.context.BaseContext:
+    """The roles' start method: a fork server that has loaded their modules and kernels
+    (runtime/preload.py) and forks each role from there, so a role starts in milliseconds
+    and shares those pages with the others. Never a plain fork of this process: a child
+    forked after a Zenoh session was opened hangs, and the fork server opens none.
+
+    A forked role's parent is the fork server, which ends when this process does (its pipe
+    from here closes): the role's parent-death signal follows (runtime/signals.py)."""
+    ctx = mp.get_context("forkserver")
+    ctx.set_forkserver_preload(["runtime.preload"])
+    return ctx
+
+
+def fork_server_pid() -> int | None:
+    """The pid of this process's fork server (a child whose command line names it), if running."""
+    me = os.getpid()
+    try:
+        tasks = os.listdir(f"/proc/{me}/task")
+    except OSError:
+        return None
+    for tid in tasks:
+        try:
+            with open(f"/proc/{me}/task/{tid}/children") as f:
+                children = [int(c) for c in f.read().split()]
+        except OSError:
+            continue
+        for pid in children:
+            try:
+                with open(f"/proc/{pid}/cmdline", "rb") as f:
+                    if b"forkserver" in f.read():
+                        return pid
+            except OSError:
+                pass
+    return None
 
 
 def describe_exit(code: int | None) -> str:
@@ -63,9 +100,10 @@ class Launch:
         self.procs: dict[str, mp.Process] = {}
         self.retired: list[mp.Process] = []  # killed on schedule: to reap, not failures
         self.endpoints: dict[str, str] = {}
-        self.ctx = mp.get_context("spawn")  # a child forked after Zenoh was loaded hangs
+        self.ctx = fork_server()
         self.plant_conn, self._plant_end = self.ctx.Pipe()
         self.logger_peak_mb: float | None = None  # the logger reports to no one: watched from here
+        self.shares: dict[str, dict] = {}  # USS and PSS of the processes that report to no one, at the run's end
 
     def roles(self) -> list[str]:
         return credentials.roles(self.scenario.robots, logger=self.record is not None)
@@ -80,11 +118,21 @@ class Launch:
         p.start()
         self.procs[role], self.endpoints[role] = p, listen
 
+    def warm_up(self) -> None:
+        """Compile what the run's kernels lack (once per version of their sources: numba
+        keeps them on disk), in a child of the fork server rather than here, so that this
+        process never loads numba; the roles then only load them from the cache."""
+        p = self.ctx.Process(target=warm_up, args=(self.scenario,), name="warm-up")
+        p.start()
+        p.join()
+        if p.exitcode != 0:
+            raise RuntimeError(f"loading the kernels failed ({describe_exit(p.exitcode)})")
+
     def start(self) -> None:
         roles = self.roles()
-        endpoints = [f"{self.scheme}/127.0.0.1:{p}" for p in free_ports(len(roles))]
-        for i, role in enumerate(roles):
-            self.spawn(role, endpoints[i], endpoints[:i])
+        endpoints = dict(zip(roles, (f"{self.scheme}/127.0.0.1:{p}" for p in free_ports(len(roles)))))
+        for role, earlier in topology.connects(self.scenario.neighbours, self.record is not None).items():
+            self.spawn(role, endpoints[role], [endpoints[r] for r in earlier])
         self.out_dir.mkdir(parents=True, exist_ok=True)
         self.write_pids()
 
@@ -105,7 +153,9 @@ class Launch:
         elif what == "restart" and (p is None or p.exitcode is not None):
             if p is not None:
                 self.retired.append(self.procs.pop(role))
-            self.spawn(role, f"{self.scheme}/127.0.0.1:{free_ports(1)[0]}", list(self.endpoints.values()))
+            linked = topology.peers(self.scenario.neighbours, self.record is not None)[role]
+            self.spawn(role, f"{self.scheme}/127.0.0.1:{free_ports(1)[0]}",
+                       [self.endpoints[r] for r in linked if r in self.endpoints])
             self.write_pids()
 
     def supervise(self) -> int:
@@ -122,6 +172,7 @@ class Launch:
                     pass
             if plant.exitcode is not None:
                 if plant.exitcode == 0:
+                    self.measure_shares()
                     return 0
                 self.report("plant", plant)
                 return 1
@@ -137,6 +188,16 @@ class Launch:
         peak = None if logger is None else peak_rss_mb(logger.pid)
         if peak is not None:
             self.logger_peak_mb = peak
+
+    def measure_shares(self) -> None:
+        """USS and PSS of the logger (still writing its last messages), the fork server and
+        this process, once the plant has ended the run (the agents report their own)."""
+        pids = {"logger": self.procs["logger"].pid if "logger" in self.procs else None,
+                "fork server": fork_server_pid(), "launcher": os.getpid()}
+        for name, pid in pids.items():
+            share = None if pid is None else own_share_mb(pid)
+            if share is not None:
+                self.shares[name] = share
 
     def report(self, role: str, p: mp.Process) -> None:
         print(f"launch.py: {role} (pid {p.pid}) ended unexpectedly: {describe_exit(p.exitcode)}; "
@@ -169,10 +230,10 @@ def run_distributed(scenario, out_dir: Path, quiet: bool = False, record: Path |
     insecure: no authentication and no access control (debugging only)."""
     install_signal_handlers()
     configure_zenoh_runtime()
-    warm_up(scenario)  # compile the kernels once here; the children load them from the cache
     launch = Launch(scenario, out_dir, quiet, record, ready_timeout, insecure)
     status, wait_first = 1, False
     try:
+        launch.warm_up()
         launch.start()
         status = launch.supervise()
         wait_first = status == 0
@@ -189,6 +250,12 @@ def run_distributed(scenario, out_dir: Path, quiet: bool = False, record: Path |
         if launch.logger_peak_mb is not None:
             peaks["logger"] = round(launch.logger_peak_mb, 1)
         peaks["launcher"] = round(peak_rss_mb(), 1)
+        shares = summary.setdefault("own_share_mb", {})
+        shares.update(launch.shares)
+        summary["own_share_mb_total"] = {k: round(sum(s[k] for s in shares.values() if s), 1) for k in ("uss", "pss")}
+        linked = topology.peers(scenario.neighbours, record is not None)
+        summary["links"] = {"total": topology.link_count(scenario.neighbours, record is not None),
+                            "per_role": {role: len(others) for role, others in linked.items()}}
         summary_path.write_text(json.dumps(summary, indent=2) + "\n")
         from viz.plots import make_plots_or_warn
         make_plots_or_warn(out_dir)

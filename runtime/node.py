@@ -54,6 +54,7 @@ class Node:
         self.scenario, self.run_id = scenario, run_id
         self.authenticated = credentials is not None
         access = None if credentials is None else access_control(run_id, scenario.neighbours)
+        self.connect = list(connect)
         self.config = zenoh_config(listen, connect, lease_ms, credentials, access)
         self.decoder = codec.Decoder.for_scenario(scenario)
         self.rejects = codec.RejectLog()
@@ -134,9 +135,29 @@ class Node:
         return self.take_until(handle, done or (lambda: name in self.alive), time.monotonic() + timeout, expect)
 
     def wait_for_peers(self, names, timeout: float, handle: Callable | None = None) -> None:
-        """Block until every name in `names` has a liveliness token, or raise PeersMissing;
-        the events meanwhile go to handle(event)."""
-        names = set(names)
+        """Block until every name in `names` has a liveliness token, or raise PeersMissing
+        naming who is awaited, since when, and what was seen; the events meanwhile go to
+        handle(event)."""
+        names, since = set(names), time.strftime("%H:%M:%S")
         if not self.take_until(handle or (lambda ev: None), lambda: names <= self.alive, time.monotonic() + timeout):
-            missing = ", ".join(sorted(names - self.alive))
-            raise PeersMissing(f"peers not seen within {timeout:g} s: {missing}")
+            raise PeersMissing(self.missing_peers(names, timeout, since))
+
+    def missing_peers(self, names: set[str], timeout: float, since: str) -> str:
+        """What a wait for `names` that timed out saw: who is still missing, who came, the
+        links open, the endpoints this peer connects to."""
+        def who(name: str) -> str:
+            role, _, ready = name.partition("/")
+            return (f"agent {role}" if role.isdigit() else role) + (" ready" if ready else "")
+
+        def listing(found) -> str:
+            found = sorted(found, key=lambda n: (not n[0].isdigit(), int(n.split("/")[0]) if n[0].isdigit() else 0, n))
+            return ", ".join(map(who, found[:12])) + (f" and {len(found) - 12} more" if len(found) > 12 else "")
+
+        missing, seen = names - self.alive, names & self.alive
+        links = len(list(self.session.info.peers_zid())) if self.session is not None else 0
+        connect = self.connect or ["none (the others connect to this peer)"]
+        return (f"waited {timeout:g} s, since {since}, for {listing(missing)}: no liveliness token of "
+                f"{'it' if len(missing) == 1 else 'them'} came; seen {len(seen)} of {len(names)} awaited"
+                f"{' (' + listing(seen) + ')' if seen else ''}; {links} Zenoh link(s) open; connecting to "
+                f"{', '.join(connect)}. A peer that never shows is not running, or no link reaches it "
+                f"(its endpoint, or credentials of another run)")

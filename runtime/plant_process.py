@@ -17,7 +17,7 @@ from broker_free_sim.messages import Control, Telemetry
 from broker_free_sim.plant import Plant
 from broker_free_sim.runlog import RunLog, TelemetryLog, percentiles_ms, safety_summary, summary, write_outputs
 from runtime.cli import Progress
-from runtime.memory import peak_rss_mb
+from runtime.memory import own_share_mb, peak_rss_mb
 from runtime.node import Liveliness, Message, Node, log
 
 
@@ -105,6 +105,8 @@ class PlantProcess:
                        safety=safety_summary(self.plant.safety, self.scenario), plant=self.plant.disturbances(),
                        peak_rss_mb={"plant": round(peak_rss_mb(), 1),
                                     **{f"agent:{j}": round(mb, 1) for j, mb in sorted(t.peak_rss_mb.items())}},
+                       own_share_mb={"plant": own_share_mb(),
+                                     **{f"agent:{j}": share for j, share in sorted(t.own_share_mb.items())}},
                        deadline_misses=self.deadline_misses, agent_events=self.failures.events,
                        authenticated=self.node.authenticated)
 

@@ -47,13 +47,30 @@ def shutdown_on_signals():
             signal.signal(s, handler)
 
 
-def die_with_parent(parent_pid: int | None) -> None:
-    """Ask the kernel for SIGTERM when the launcher dies (no orphans, even after SIGKILL)."""
-    if parent_pid is None:
+def die_with_parent(launcher_pid: int | None) -> None:
+    """Ask the kernel for SIGTERM when this process's parent dies (no orphans, even after
+    SIGKILL). The parent is the launcher itself, or the launcher's fork server
+    (runtime/launcher.py), which ends as soon as the launcher does."""
+    if launcher_pid is None:
         return
+    term_with_parent()
+    parent = os.getppid()
+    if launcher_pid not in (parent, parent_of(parent)):  # the parent died before prctl took effect
+        raise Shutdown(signal.SIGTERM)
+
+
+def term_with_parent() -> None:
+    """SIGTERM for this process when its parent (thread) ends: Linux's parent-death signal."""
     try:
         ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
     except OSError:
         pass
-    if os.getppid() != parent_pid:  # the parent died before prctl took effect
-        raise Shutdown(signal.SIGTERM)
+
+
+def parent_of(pid: int) -> int | None:
+    """The parent of process `pid` (None once it is gone)."""
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return int(f.read().rsplit(")", 1)[1].split()[1])  # after the name, which may hold spaces
+    except (OSError, ValueError, IndexError):
+        return None

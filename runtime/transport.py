@@ -58,7 +58,10 @@ def zenoh_config(listen: str | None, connect=(), lease_ms: int = 1000, credentia
     listen/connect are Zenoh endpoints such as tcp/127.0.0.1:7447 (the launcher hands out
     127.0.0.1 ones; other hosts only when a user passes them). The lease bounds how long a
     frozen peer stays alive: a killed peer's link closes and it is gone in milliseconds, a
-    frozen one (SIGSTOP) only when its lease runs out. With `credentials`
+    frozen one (SIGSTOP) only when its lease runs out. Gossip scouting is off: a peer
+    links only to the endpoints it is given and to those that connect to it, so a run's
+    links follow its graph (runtime/topology.py); with gossip on, every peer would link to
+    every peer it hears of, a full mesh that did not come up at 48 robots. With `credentials`
     (runtime.credentials) the peer speaks mutual TLS only (tls/ endpoints) and applies
     the run's `access` control rules; without, plain TCP and no rules (--insecure).
 
@@ -72,7 +75,7 @@ def zenoh_config(listen: str | None, connect=(), lease_ms: int = 1000, credentia
         "listen": {"endpoints": [listen] if listen else []},
         "connect": {"endpoints": list(connect),
                     "retry": {"period_init_ms": 50, "period_max_ms": 500, "period_increase_factor": 1.5}},
-        "scouting": {"multicast": {"enabled": False}, "delay": 0, "gossip": {"enabled": True}},
+        "scouting": {"multicast": {"enabled": False}, "delay": 0, "gossip": {"enabled": False}},
         "transport": {"link": {"tx": {"lease": lease_ms}, "rx": {"max_message_size": 1 << 20}}},
     }
     if credentials is not None:

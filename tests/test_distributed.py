@@ -141,7 +141,10 @@ def test_missing_peers_fail_with_status_1_and_a_clear_error(tmp_path):
     code, _, err = run_to_end("--role", "plant", "--run-id", "alone", "--listen", "tcp/127.0.0.1:0", "--insecure",
                               "--ready-timeout", "1", "--quiet", "--no-record", "--out", tmp_path / "x")
     assert code == 1
-    assert "peers not seen within 1 s" in err and "0/ready" in err
+    error = next(line for line in err.splitlines() if line.startswith("plant: error:"))
+    assert "waited 1 s, since " in error  # who waits, since when, for whom, what it saw
+    assert "for agent 0 ready, agent 1 ready, agent 2 ready:" in error
+    assert "seen 0 of 3 awaited" in error and "0 Zenoh link(s) open" in error
 
 
 def test_bad_role_exits_2(tmp_path):
@@ -209,7 +212,8 @@ def test_malformed_messages_are_rejected_counted_and_change_nothing(tmp_path):
         prefix = f"cpso/{info['run_id']}/"
         # a well-formed best of robot 0, on robot 2's key: a robot speaking for another
         impostor = codec.encode(Best(0, 10**6, 1, np.zeros(3), np.zeros(18), 0.0, False, 10**9))
-        with zenoh.open(zenoh_config(None, [info["endpoints"]["plant"]])) as s:  # loopback only
+        # the run's peers link along the graph and relay nothing: reach every one of them (loopback only)
+        with zenoh.open(zenoh_config(None, list(info["endpoints"].values()))) as s:
             pubs = {key: s.declare_publisher(prefix + key) for key in ("best/0", "best/2", "state/1", "control/2")}
             assert wait_for(lambda: len(list(s.info.peers_zid())) >= 4, 30), "this peer never met the run's peers"
             assert all(matched(pub) for pub in pubs.values()), "the run's subscribers never reached this peer"

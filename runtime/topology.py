@@ -1,0 +1,54 @@
+"""Which roles of a run link to which: the links follow the graph, not every pair.
+
+Zenoh peers do not forward for each other (peer-to-peer routing), so every flow of data
+needs a direct link between its publisher and its subscriber:
+- agent j and the plant: j's state out, j's control and telemetry in;
+- agent j and its graph neighbours: the bests, both ways along an edge;
+- the logger and every other role: it records the states, the controls, the telemetry
+  and the plant's tick records.
+That is all a run needs. Gossip scouting is off (runtime/transport.py), so no peer links
+to a peer it was told of: a run of N robots on a ring has 3N + 1 links (a plant and a
+logger), where a full mesh of its N + 2 roles has (N + 2)(N + 1)/2, 1,225 at N = 48.
+
+Each link is made once, by the role later in `roles()` (plant, agents in order, logger):
+it connects to the earlier end's endpoint, retrying until that end is up. A role that
+comes back (a restarted agent) connects to all the roles it links to, whatever their order.
+"""
+
+from __future__ import annotations
+
+from runtime.credentials import roles as roles_of_run
+
+
+def peers(neighbours, logger: bool = True) -> dict[str, list[str]]:
+    """Every role of a run (graph `neighbours`, robot j's list at index j) and the roles it
+    links to, in roles() order."""
+    n = len(neighbours)
+    linked = {role: set() for role in roles_of_run(n, logger)}
+
+    def link(a: str, b: str) -> None:
+        linked[a].add(b)
+        linked[b].add(a)
+
+    for j in range(n):
+        link(f"agent:{j}", "plant")
+        for i in neighbours[j]:  # the bests of i go to j: one link per edge, whichever way it runs
+            link(f"agent:{j}", f"agent:{i}")
+    if logger:
+        for role in linked:
+            if role != "logger":
+                link("logger", role)
+    order = {role: k for k, role in enumerate(linked)}
+    return {role: sorted(others, key=order.__getitem__) for role, others in linked.items()}
+
+
+def connects(neighbours, logger: bool = True) -> dict[str, list[str]]:
+    """Every role and the roles it connects to: the ones it links to that come before it
+    in roles() order (each link made once, by its later end)."""
+    linked = peers(neighbours, logger)
+    order = {role: k for k, role in enumerate(linked)}
+    return {role: [r for r in others if order[r] < order[role]] for role, others in linked.items()}
+
+
+def link_count(neighbours, logger: bool = True) -> int:
+    return sum(len(c) for c in connects(neighbours, logger).values())
