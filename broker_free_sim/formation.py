@@ -7,7 +7,7 @@ import math
 import numpy as np
 
 PATTERNS = ("line", "triangle", "wedge", "polygon", "grid")
-GRAPHS = ("complete", "ring", "chain", "star")
+GRAPHS = ("complete", "ring", "chain", "star", "nearest")
 
 
 def pattern_offsets(pattern: str, count: int, spacing: float) -> np.ndarray:
@@ -47,8 +47,10 @@ def pattern_offsets(pattern: str, count: int, spacing: float) -> np.ndarray:
     return offsets - offsets.mean(axis=0)
 
 
-def graph_neighbours(kind: str, count: int, edges=None) -> tuple[tuple[int, ...], ...]:
-    """Neighbour sets N_j of an undirected graph: a named kind, or an explicit edge list."""
+def graph_neighbours(kind: str, count: int, edges=None, offsets=None, k: int = 4) -> tuple[tuple[int, ...], ...]:
+    """Neighbour sets N_j of an undirected graph: a named kind, or an explicit edge list.
+    "nearest": each robot and the k robots whose formation slots (`offsets`) are nearest
+    its own (ties by index), the edges taken both ways, so a robot may have more than k."""
     if kind == "complete":
         pairs = [(i, j) for i in range(count) for j in range(i + 1, count)]
     elif kind == "ring":
@@ -57,6 +59,8 @@ def graph_neighbours(kind: str, count: int, edges=None) -> tuple[tuple[int, ...]
         pairs = _chain(count)
     elif kind == "star":
         pairs = [(0, j) for j in range(1, count)]
+    elif kind == "nearest":
+        pairs = _nearest(np.asarray(offsets, float), k)
     elif kind == "explicit":
         pairs = [tuple(e) for e in edges]
     else:
@@ -67,6 +71,13 @@ def graph_neighbours(kind: str, count: int, edges=None) -> tuple[tuple[int, ...]
             nbrs[i].add(j)
             nbrs[j].add(i)
     return tuple(tuple(sorted(n)) for n in nbrs)
+
+
+def _nearest(offsets: np.ndarray, k: int):
+    distance = np.linalg.norm(offsets[:, None, :] - offsets[None, :, :], axis=2)
+    np.fill_diagonal(distance, np.inf)
+    nearest = np.argsort(distance, axis=1, kind="stable")[:, :min(k, len(offsets) - 1)]
+    return [(i, int(j)) for i, row in enumerate(nearest) for j in row]
 
 
 def _chain(count: int):

@@ -253,7 +253,7 @@ def from_dict(raw: dict) -> Scenario:
     offsets, formation_name = _formation(top.table("formation"), count)
     ref = _reference(top.table("reference"))
     poses = _initial_poses(rt, count, offsets, ref, seed)
-    neighbours, graph_name = _graph(top.table("graph"), count)
+    neighbours, graph_name = _graph(top.table("graph"), count, offsets)
     mpc = _mpc(top.table("mpc"))
     swarm = _swarm(top.table("swarm"))
     network = _network(top.table("network"), count, dt)
@@ -324,8 +324,9 @@ def _initial_poses(t: Table, count: int, offsets, ref: Reference, seed: int) -> 
     return poses
 
 
-def _graph(t: Table, count: int):
+def _graph(t: Table, count: int, offsets):
     kind = t.choice("kind", "complete", formation.GRAPHS + ("explicit",))
+    k = t.number("k", 4, lo=1, integer=True) if kind == "nearest" else None  # nearest: slots per robot
     edges = None
     if kind == "explicit":
         edges = t.get("edges", None)
@@ -334,7 +335,7 @@ def _graph(t: Table, count: int):
                                                             and 0 <= i < count for i in e) for e in edges)):
             raise ScenarioError("graph.edges", edges, f"a non-empty list of [i, j] pairs of robot indices 0..{count - 1}")
     t.close()
-    return formation.graph_neighbours(kind, count, edges), kind
+    return formation.graph_neighbours(kind, count, edges, offsets, k), kind
 
 
 def _mpc(t: Table) -> Mpc:

@@ -69,7 +69,9 @@ FLAGS = (
     Flag("robots", "robots.count", "number of robots; they start on their formation slots (named pattern)",
          int, "N"),
     Flag("formation", "formation.pattern", "named formation pattern", str, choices=PATTERNS),
-    Flag("graph", "graph.kind", "neighbour graph", str, choices=GRAPHS),
+    Flag("graph", "graph.kind", "neighbour graph (nearest: each robot and the --nearest robots whose formation "
+         "slots are closest, both ways)", str, choices=GRAPHS),
+    Flag("nearest", "graph.k", "graph nearest: how many nearest slots each robot links to (default 4)", int, "K"),
     Flag("mode", "network.mode", "sync (default): the exchange in simulated time, delays and bandwidth change "
          "what the robots know, not how long the run takes, and both runtimes give the same run; the wall-clock "
          "modes (distributed runtime): async (never wait, take what has arrived), realtime (wall-clock plant, "
