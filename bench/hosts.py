@@ -6,8 +6,9 @@ wrote for it, as on real machines. Needs root and iproute2 (ip, tc).
 
   python3 bench/hosts.py cut        a real cut of one agent's link, beside the modelled --partition
   python3 bench/hosts.py bandwidth  tbf rate caps on the agents' links, beside the --bandwidth model
-  python3 bench/hosts.py scale      start-up and memory of 6, 12, 24 robots, full mesh against gossip
-  python3 bench/hosts.py            all three (about 4 min on 2 cores)
+  python3 bench/hosts.py            both (about 3 min on 2 cores)
+
+Scale on one machine (start-up, memory, links against N) is bench/scale.py.
 
 Hosts: a (plant), b (agents 0 and 1), c (agent 2); paper scenario, sync, small swarm (30
 particles x 20 generations). Every namespace, link and process is removed when a run
@@ -32,7 +33,6 @@ import os
 import secrets
 import shutil
 import signal
-import statistics
 import subprocess
 import sys
 import tempfile
@@ -505,101 +505,9 @@ def bench_bandwidth(rates: list[float], duration: float) -> None:
     print(f"(lockstep e_F 2nd half, every real run: {lockstep['formation_error']['mean_last_half']:.3g})")
 
 
-def bench_scale(sizes: list[int], duration: float, strategies: list[str]) -> None:
-    """Launched runs of ring scenarios on loopback: start-up and memory per process, by the
-    way the peers find each other (mesh: connect to every earlier role, as the launcher
-    does; star: connect to the plant only and let gossip scouting make the other links)."""
-    from broker_free_sim import scenario as scenario_mod  # noqa: PLC0415
-    rows = []
-    for n in sizes:
-        sc = scenario_mod.load(None, {"duration": duration, "robots.count": n, "graph.kind": "ring",
-                                      "formation.pattern": "polygon", "swarm.particles": 30,
-                                      "swarm.generations": 20})
-        for strategy in strategies:
-            r = launched(sc, strategy)
-            agents = [v for k, v in r["peak_rss_mb"].items() if k.startswith("agent:")]
-            rows.append((n, strategy, f"{r['startup_s']:.1f}", r["links"], n * (n + 1) // 2,
-                         f"{r['peak_rss_mb']['plant']:.0f}", f"{statistics.mean(agents):.0f}", f"{max(agents):.0f}",
-                         f"{r['peak_rss_mb']['launcher']:.0f}", f"{sum(agents) + r['peak_rss_mb']['plant']:.0f}",
-                         f"{r['step_ms']:.1f}"))
-    print(table(["robots", "connects", "start-up s", "TCP links", "pairs", "plant MB", "agent MB mean",
-                 "agent MB max", "launcher MB", "plant + agents MB", "step median ms"], rows))
-
-
-def launched(sc, strategy: str) -> dict:
-    """One run through the launcher's own supervisor (runtime/launcher.py), its peers
-    connected per `strategy`; start-up: from the first spawn to tick 0 (the first row of
-    metrics.csv, less the median step)."""
-    from runtime.launcher import Launch, free_ports  # noqa: PLC0415
-    from runtime.memory import peak_rss_mb  # noqa: PLC0415
-    from runtime.roles import warm_up  # noqa: PLC0415
-    from runtime.transport import configure_zenoh_runtime  # noqa: PLC0415
-
-    class Connected(Launch):
-        def start(self):
-            roles = self.roles()
-            self.ports = free_ports(len(roles))
-            eps = [f"{self.scheme}/127.0.0.1:{p}" for p in self.ports]
-            for i, role in enumerate(roles):
-                self.spawn(role, eps[i], eps[:i] if strategy == "mesh" else eps[:min(i, 1)])
-            self.out_dir.mkdir(parents=True, exist_ok=True)
-            self.write_pids()
-
-    configure_zenoh_runtime()
-    warm_up(sc)
-    with tempfile.TemporaryDirectory() as tmp:
-        out = Path(tmp)
-        launch = Connected(sc, out, quiet=True, record=None, ready_timeout=300.0)
-        first_row, links = {}, {}
-        done = threading.Event()
-
-        def watch():  # the first tick's time; the links, most of them seen while the run goes on
-            while not done.is_set():
-                if "t" not in first_row:
-                    if (out / "metrics.csv").exists() and len((out / "metrics.csv").read_text().splitlines()) > 1:
-                        first_row["t"] = time.monotonic()
-                    time.sleep(0.01)
-                else:
-                    links["n"] = max(links.get("n", 0), established(launch.ports))
-                    time.sleep(0.2)
-        status = 1
-        t0 = time.monotonic()
-        watcher = threading.Thread(target=watch, daemon=True)
-        try:
-            launch.start()
-            watcher.start()
-            status = launch.supervise()
-        finally:
-            done.set()
-            launch.stop(status == 0)
-        if status != 0:
-            raise RuntimeError(f"{sc.robots} robots ({strategy}): status {status}")
-        s = json.loads((out / "summary.json").read_text())
-        step = s["step_time_ms"]["median"]
-        return {"startup_s": first_row["t"] - t0 - step / 1e3, "links": links.get("n"), "step_ms": step,
-                "peak_rss_mb": {**s["peak_rss_mb"], "launcher": peak_rss_mb()}}
-
-
-def established(ports) -> int:
-    """Pairs of the run's processes joined by an established TCP connection (its links),
-    from the two ends of each loopback connection and the processes that hold them."""
-    p = subprocess.run(["ss", "-Htnp", "state", "established"], capture_output=True, text=True)
-    ends = []  # (local address, peer address, pid)
-    for line in p.stdout.splitlines():
-        words = line.split()
-        if len(words) >= 5 and "pid=" in words[4]:
-            ends.append((words[2], words[3], int(words[4].split("pid=")[1].split(",")[0])))
-    owner = {local: pid for local, _, pid in ends}
-    listening = {f"127.0.0.1:{x}" for x in ports}
-    pairs = {frozenset((pid, owner[peer])) for local, peer, pid in ends
-             if peer in owner and (peer in listening or local in listening) and owner[peer] != pid}
-    return len(pairs)
-
-
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("what", nargs="*", default=["cut", "bandwidth", "scale"],
-                   help="cut, bandwidth, scale (default: all three)")
+    p.add_argument("what", nargs="*", default=["cut", "bandwidth"], help="cut, bandwidth (default: both)")
     p.add_argument("--cut-duration", type=float, default=90.0, help="cut: simulated seconds of the run (default 90)")
     p.add_argument("--cut-after", type=float, default=2.0,
                    help="cut: wall seconds after the first tick before the link goes down (default 2)")
@@ -611,20 +519,15 @@ def main(argv=None) -> int:
                    help="bandwidth: tbf rates, kbit/s (default 300 1000 3000)")
     p.add_argument("--bandwidth-duration", type=float, default=2.0,
                    help="bandwidth: simulated seconds per run (default 2)")
-    p.add_argument("--robots", type=int, nargs="+", default=[6, 12, 24], help="scale: ring sizes (default 6 12 24)")
-    p.add_argument("--connect", nargs="+", default=["mesh", "star"], choices=["mesh", "star"],
-                   help="scale: mesh (every earlier role, as the launcher) and/or star (the plant only, gossip "
-                        "scouting makes the rest)")
-    p.add_argument("--scale-duration", type=float, default=3.0, help="scale: simulated seconds per run (default 3)")
     a = p.parse_args(argv)
     if a.what and a.what[0] == "observe":  # internal: the observer inside a namespace
         spec = json.loads(a.what[1])
         observe(spec["run_id"], spec["args"], Path(spec["credentials"]), spec["connect"], Path(spec["out"]),
                 spec["seconds"])
         return 0
-    bad = sorted(set(a.what) - {"cut", "bandwidth", "scale"})
+    bad = sorted(set(a.what) - {"cut", "bandwidth"})
     if bad:
-        p.error(f"unknown bench {bad[0]!r}: expected cut, bandwidth or scale")
+        p.error(f"unknown bench {bad[0]!r}: expected cut or bandwidth (scale: bench/scale.py)")
     if {"cut", "bandwidth"} & set(a.what) and (why := namespaces_unavailable()):
         p.error(f"cut and bandwidth need network namespaces: {why}")
     if "cut" in a.what:
@@ -633,9 +536,6 @@ def main(argv=None) -> int:
     if "bandwidth" in a.what:
         print("\n## Bandwidth caps (tbf)\n")
         bench_bandwidth(a.rates, a.bandwidth_duration)
-    if "scale" in a.what:
-        print("\n## Scale of the mesh\n")
-        bench_scale(a.robots, a.scale_duration, a.connect)
     return 0
 
 
