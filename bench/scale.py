@@ -86,8 +86,7 @@ def distributed(sc, topology: str = "graph", record: bool = True) -> dict:
     class Linked(Launch):
         def start(self):
             roles = self.roles()
-            self.ports = free_ports(len(roles))
-            eps = dict(zip(roles, (f"{self.scheme}/127.0.0.1:{p}" for p in self.ports)))
+            eps = dict(zip(roles, (f"{self.scheme}/127.0.0.1:{p}" for p in free_ports(len(roles)))))
             plan = topology_mod.connects(self.scenario.neighbours, self.record is not None)
             for i, role in enumerate(roles):
                 earlier = plan[role] if topology == "graph" else roles[:i]
@@ -110,7 +109,8 @@ def distributed(sc, topology: str = "graph", record: bool = True) -> dict:
                         first_row["t"] = time.monotonic()
                     time.sleep(0.01)
                 else:
-                    links["n"] = max(links.get("n", 0), established(launch.ports))
+                    pids = {role: p.pid for role, p in launch.procs.items()}
+                    links["n"] = max(links.get("n", 0), topology_mod.established_links(launch.endpoints, pids) or 0)
                     time.sleep(0.5)
         status = 1
         t0 = time.monotonic()
@@ -153,22 +153,6 @@ def distributed(sc, topology: str = "graph", record: bool = True) -> dict:
                 "links_agent_max": max(len(v) for k, v in linked.items() if k.startswith("agent:"))
                 if topology == "graph" else len(linked) - 1,
                 "fallbacks": s.get("fallback_ticks", 0), "missed": s["messages"]["missed"], **per_tick(s)}
-
-
-def established(ports) -> int:
-    """Pairs of the run's processes joined by an established TCP connection (its links),
-    from the two ends of each loopback connection and the processes that hold them."""
-    p = subprocess.run(["ss", "-Htnp", "state", "established"], capture_output=True, text=True)
-    ends = []  # (local address, peer address, pid)
-    for line in p.stdout.splitlines():
-        words = line.split()
-        if len(words) >= 5 and "pid=" in words[4]:
-            ends.append((words[2], words[3], int(words[4].split("pid=")[1].split(",")[0])))
-    owner = {local: pid for local, _, pid in ends}
-    listening = {f"127.0.0.1:{x}" for x in ports}
-    pairs = {frozenset((pid, owner[peer])) for local, peer, pid in ends
-             if peer in owner and (peer in listening or local in listening) and owner[peer] != pid}
-    return len(pairs)
 
 
 def apart(spec: dict) -> dict:

@@ -137,7 +137,8 @@ class Launch:
         self.write_pids()
 
     def write_pids(self) -> None:
-        pids = {"launcher": os.getpid(), **{role: p.pid for role, p in self.procs.items()}}
+        pids = {"launcher": os.getpid(), "fork server": fork_server_pid(),
+                **{role: p.pid for role, p in self.procs.items()}}
         (self.out_dir / "processes.json").write_text(json.dumps(
             {"run_id": self.run_id, "pids": pids, "endpoints": self.endpoints}, indent=2))
 

@@ -17,6 +17,9 @@ comes back (a restarted agent) connects to all the roles it links to, whatever t
 
 from __future__ import annotations
 
+import shutil
+import subprocess
+
 from runtime.credentials import roles as roles_of_run
 
 
@@ -52,3 +55,24 @@ def connects(neighbours, logger: bool = True) -> dict[str, list[str]]:
 
 def link_count(neighbours, logger: bool = True) -> int:
     return sum(len(c) for c in connects(neighbours, logger).values())
+
+
+def established_links(endpoints: dict[str, str], pids: dict[str, int]) -> int | None:
+    """A diagnostic for tests and benchmarks on one machine. Pairs of the run's roles joined by an established loopback TCP connection (ss), or
+    None where ss is missing: each connection counted at its connecting end, a socket of
+    one role whose peer is another role's listening endpoint (a connecting socket's own
+    port may be one that free_ports handed to a role not yet listening: not its owner)."""
+    if shutil.which("ss") is None:
+        return None
+    listening = {ep.split("/", 1)[1]: role for role, ep in endpoints.items()}
+    role_of = {pid: role for role, pid in pids.items()}
+    out = subprocess.run(["ss", "-Htnp", "state", "established"], capture_output=True, text=True).stdout
+    pairs = set()
+    for line in out.splitlines():
+        words = line.split()
+        if len(words) >= 5 and "pid=" in words[4]:
+            role = role_of.get(int(words[4].split("pid=")[1].split(",")[0]))
+            local, peer = words[2], words[3]
+            if role is not None and peer in listening and listening.get(local) != role and listening[peer] != role:
+                pairs.add(frozenset((role, listening[peer])))
+    return len(pairs)

@@ -54,7 +54,7 @@ def test_sync_run_matches_inprocess(tmp_path, args):
     assert m == json.loads((tmp_path / "i" / "summary.json").read_text())["messages"]  # bytes included
     assert set(summary["step_time_ms"]) >= {"median", "p95", "compute", "wait"}
     pids = json.loads((tmp_path / "d" / "processes.json").read_text())["pids"]
-    assert len(pids) == robots + 2  # launcher, plant, agents
+    assert len(pids) == robots + 3  # launcher, its fork server, plant, agents
     assert not any(pid_alive(pid) for role, pid in pids.items() if role != "launcher")
 
 
@@ -260,3 +260,15 @@ def test_an_alive_but_silent_agent_gets_the_fallback_and_its_particles_are_misse
     for link in ("1->0", "1->2"):
         assert summary["messages"]["links"][link]["received"] == 0
         assert summary["messages"]["links"][link]["missed"] == ticks * gens
+
+
+def test_a_team_of_one_runs_distributed_as_inprocess(tmp_path):
+    """--robots 1: one agent with no links, the plant and the launcher; it ran its ticks and
+    then the plant died in the summary (link_prediction_errors of no links)."""
+    args = ["--robots", "1", "--duration", "0.5", "--particles", "5", "--generations", "3", *EXACT]
+    code, _, err = run_to_end(*args, "--quiet", "--no-record", "--out", tmp_path / "d")
+    assert code == 0, err
+    assert (tmp_path / "d" / "metrics.csv").read_text() == inprocess(tmp_path, "i", *args)
+    summary = json.loads((tmp_path / "d" / "summary.json").read_text())
+    assert summary["robots"] == 1 and summary["ticks"] == 5 and summary["messages"]["links"] == {}
+    assert summary["prediction_error"]["links"] == {}
