@@ -17,16 +17,21 @@ from __future__ import annotations
 import argparse
 import csv
 import json
+import math
 import sys
 from pathlib import Path
 
 import numpy as np
+import matplotlib
+import matplotlib.cm
+import matplotlib.colors
 from matplotlib.figure import Figure
 
 from broker_free_sim import scenario as scenario_mod
 
 FIGSIZE = (12.0, 8.0)  # inches
 DPI = 100  # -> 1200 x 800 pixels
+LEGEND_ROBOTS = 12  # more robots than this: no legend entry each, a colour scale by index instead
 SNAPSHOT_EVERY = 5.0  # s between drawn formation polygons, as in the paper's Fig. 2
 MARKERS = ("s", "*", "^", "o", "D", "v", "P", "X")  # robot j: paper's squares, stars, triangles, then more
 COLORS = ("tab:blue", "tab:orange", "tab:green", "tab:red", "tab:purple",
@@ -123,13 +128,25 @@ def trajectories_figure(sc, cols) -> Figure:
         closed = np.arange(m + 1) % m
         for k in snap:
             ax.plot(xy[k, closed, 0], xy[k, closed, 1], "-", color="0.2", lw=0.8)
+        many = m > LEGEND_ROBOTS  # a legend of every robot would not fit: colours by index, a few labelled
+        palette = matplotlib.colormaps["turbo"]
         for j in range(m):
-            c, mk = COLORS[j % len(COLORS)], MARKERS[j % len(MARKERS)]
-            ax.plot(xy[:, j, 0], xy[:, j, 1], "-", color=c, lw=1.0)
-            ax.plot(xy[snap, j, 0], xy[snap, j, 1], mk, color=c, ms=7, mfc="none", label=f"robot {j}")
+            c = palette(0.05 + 0.9 * j / max(m - 1, 1)) if many else COLORS[j % len(COLORS)]
+            mk = "o" if many else MARKERS[j % len(MARKERS)]
+            ax.plot(xy[:, j, 0], xy[:, j, 1], "-", color=c, lw=0.6 if many else 1.0)
+            ax.plot(xy[snap, j, 0], xy[snap, j, 1], mk, color=c, ms=3 if many else 7, mfc="none",
+                    label=None if many else f"robot {j}")
             if sc.safety.radius > 0:
                 for k in snap:
                     ax.add_patch(Circle(xy[k, j], sc.safety.radius, fc="none", ec=c, lw=0.6, alpha=0.7))
+        if many:
+            every = math.ceil(m / LEGEND_ROBOTS)
+            for j in range(0, m, every):
+                ax.annotate(str(j), xy[-1, j], xytext=(3, 3), textcoords="offset points", fontsize=8,
+                            color=palette(0.05 + 0.9 * j / max(m - 1, 1)))
+            bar = fig.colorbar(matplotlib.cm.ScalarMappable(matplotlib.colors.Normalize(0, m - 1), palette),
+                               ax=ax, fraction=0.035, pad=0.02)
+            bar.set_label(f"robot (every {every}th labelled at its last pose)" if every > 1 else "robot")
         centre = xy[snap].mean(axis=1)
         ax.plot(centre[:, 0], centre[:, 1], "o", color="k", ms=3, label="formation centre")
     ax.set_aspect("equal", adjustable="datalim")
