@@ -37,9 +37,10 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--no-record", action="store_true", help="write no Rerun recording")
     r.add_argument("--bag", action="store_true",
                    help="also write a ROS 2 bag of the run (rosbag2 folder OUT/bag: metadata.yaml and MCAP; poses, "
-                        "inputs, reference, tf, markers, metrics and events in simulated time, with /clock), made "
-                        "from the output folder after the run; `python -m viz.bag RUN_DIR` does the same later "
-                        "(see docs/ros2.md)")
+                        "inputs, reference, tf, markers, metrics and events in simulated time, with /clock), written "
+                        "live from the run's messages (with plans and measured poses; distributed: by the logger), "
+                        "else from the output folder after the run (--no-record); `python -m viz.bag RUN_DIR` "
+                        "exports a finished run (see docs/ros2.md)")
     d = p.add_argument_group("distributed roles (one process by hand, e.g. on another machine)")
     d.add_argument("--role", help="plant, logger or agent:<j>: run only this role")
     d.add_argument("--run-id", help="the run's id: every role of one run must share it")
@@ -100,13 +101,14 @@ def main(argv=None) -> int:
     if args.role:
         return run_one_role(parser, args, sc, out, record)
     if args.inprocess:
-        return then_bag(args, out, run_inprocess(parser, sc, out, args.quiet, record))
+        return then_bag(args, out, run_inprocess(parser, sc, out, args.quiet, record, out / "bag" if args.bag else None))
     if not sc.distributed:
         parser.error(f"controller {sc.controller} is one solver for the whole team, not one process per robot: "
                      "run it with --inprocess")
     from runtime.launcher import run_distributed
-    return then_bag(args, out, run_distributed(sc, out, quiet=args.quiet, record=record,
-                                               ready_timeout=args.ready_timeout, insecure=args.insecure))
+    live_bag = out / "bag" if args.bag and record is not None else None  # the logger writes it as it hears
+    return then_bag(args, out, run_distributed(sc, out, quiet=args.quiet, record=record, ready_timeout=args.ready_timeout,
+                                               insecure=args.insecure, bag=live_bag))
 
 
 def then_bag(args, out: Path, status: int) -> int:
@@ -139,7 +141,7 @@ def make_credentials(parser, args, sc) -> int:
 
 
 
-def run_inprocess(parser, sc, out: Path, quiet: bool, record) -> int:
+def run_inprocess(parser, sc, out: Path, quiet: bool, record, bag: Path | None = None) -> int:
     from runtime.inprocess import central_faults, run_inprocess
     from runtime.signals import Shutdown, shutdown_on_signals
     if sc.network.mode != "sync":
@@ -149,7 +151,7 @@ def run_inprocess(parser, sc, out: Path, quiet: bool, record) -> int:
         parser.error(why)
     try:
         with shutdown_on_signals():  # Ctrl-C and SIGTERM: stop after writing the completed ticks
-            run_inprocess(sc, out, quiet=quiet, record=record)
+            run_inprocess(sc, out, quiet=quiet, record=record, bag=bag)
     except Shutdown as e:
         print(f"\nlaunch.py: {e}: outputs of the completed ticks are in {out}", file=sys.stderr)
         return 128 + e.signum

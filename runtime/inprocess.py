@@ -136,12 +136,14 @@ class InProcessRun:
 
 
 def run_inprocess(scenario: Scenario, out_dir: Path, quiet: bool = False, record: Path | None = None,
-                  plots: bool = True) -> dict:
+                  plots: bool = True, bag: Path | None = None) -> dict:
     """Run to the end (or to an interruption, which propagates after the outputs of the
     completed ticks are written); write metrics.csv (streamed), summary.json, the
     recording and plots."""
     out_dir.mkdir(parents=True, exist_ok=True)
     run = InProcessRun(scenario, stream_to=out_dir / "metrics.csv")
+    from viz.bag import attach_bag  # a writer that writes nothing without a path
+    bag_writer = attach_bag(run.bus, scenario, bag, run_id=f"{scenario.name}-seed{scenario.seed}-inprocess")
     recorder = None
     if record is not None:
         from viz.recorder import Recorder
@@ -161,6 +163,7 @@ def run_inprocess(scenario: Scenario, out_dir: Path, quiet: bool = False, record
                          peak_rss_mb={"inprocess": round(peak_rss_mb(), 1)}, plant=run.plant.disturbances(),
                          agent_events=run.failures.events)
         write_outputs(out_dir, run.log, result)
+        bag_writer.close(result)
         if recorder is not None:
             for e in run.failures.events:
                 recorder.warn(f"robot {e['robot']} {e['event']} at t = {e['t']:g} s", e["tick"])

@@ -86,8 +86,10 @@ def describe_exit(code: int | None) -> str:
 
 class Launch:
     def __init__(self, scenario, out_dir: Path, quiet: bool = False, record: Path | None = None,
-                 ready_timeout: float = 30.0, insecure: bool = False):
+                 ready_timeout: float = 30.0, insecure: bool = False, bag: Path | None = None):
+        """bag: the logger also writes a ROS 2 bag there (viz/bag.py)."""
         self.scenario, self.out_dir, self.quiet, self.record = scenario, out_dir, quiet, record
+        self.bag = bag
         self.run_id = secrets.token_hex(4)
         self.ready_timeout = ready_timeout
         # fresh credentials for every role, kept in this process and handed over the spawn pipe
@@ -111,7 +113,7 @@ class Launch:
     def spawn(self, role: str, listen: str, connect: list[str]) -> None:
         opts = role_options(self.scenario, self.run_id, listen, connect, self.out_dir, self.quiet,
                             self.ready_timeout, self.record is not None, self.record, self.credentials.get(role),
-                            os.getpid())
+                            os.getpid(), self.bag)
         if role == "plant":
             opts["supervisor"] = self._plant_end
         p = self.ctx.Process(target=run_role, args=(role, opts), name=role)
@@ -226,12 +228,12 @@ class Launch:
 
 
 def run_distributed(scenario, out_dir: Path, quiet: bool = False, record: Path | None = None,
-                    ready_timeout: float = 30.0, insecure: bool = False) -> int:
+                    ready_timeout: float = 30.0, insecure: bool = False, bag: Path | None = None) -> int:
     """Spawn, supervise and stop a run; its exit status. Ctrl-C and SIGTERM stop every child.
     insecure: no authentication and no access control (debugging only)."""
     install_signal_handlers()
     configure_zenoh_runtime()
-    launch = Launch(scenario, out_dir, quiet, record, ready_timeout, insecure)
+    launch = Launch(scenario, out_dir, quiet, record, ready_timeout, insecure, bag)
     status, wait_first = 1, False
     try:
         launch.warm_up()

@@ -17,9 +17,12 @@ from viz.recorder import Recorder
 
 
 def run_logger(scenario, run_id: str, listen, connect, ready_timeout: float, record: Path,
-               out_dir: Path, credentials=None) -> int:
+               out_dir: Path, credentials=None, bag: Path | None = None) -> int:
+    """bag: also write a ROS 2 bag of what the logger hears there (viz/bag.py)."""
+    from viz.bag import attach_bag
     record.parent.mkdir(parents=True, exist_ok=True)
     recorder = Recorder(scenario, record, run_id)
+    bag_writer = attach_bag(None, scenario, bag, run_id)
     lost: dict[str, int] = {}  # robots whose token went, and the tick then: a loss only if the run goes on
     unheard: set[str] = set()  # robots whose tokens went with the plant's: the logger's own link, not theirs
     running = False  # from the run's start on, agents that come and go are logged
@@ -28,6 +31,7 @@ def run_logger(scenario, run_id: str, listen, connect, ready_timeout: float, rec
         if isinstance(ev, Message):
             msg = ev.msg
             recorder.log_message(msg)
+            bag_writer.log_message(msg)
             if isinstance(msg, TickRecord):
                 for name, tick in [(n, k) for n, k in lost.items() if msg.tick > k]:
                     recorder.warn(f"robot {name} lost at tick {tick}", tick)
@@ -69,5 +73,7 @@ def run_logger(scenario, run_id: str, listen, connect, ready_timeout: float, rec
                 recorder.warn(f"logger rejected {node.rejects.count} malformed message(s)")
     finally:
         summary_path = out_dir / "summary.json"
-        recorder.close(json.loads(summary_path.read_text()) if summary_path.exists() else None)
+        summary = json.loads(summary_path.read_text()) if summary_path.exists() else None
+        recorder.close(summary)
+        bag_writer.close(summary)
     return 0

@@ -26,14 +26,16 @@ def parse_role(role: str, robots: int) -> tuple[str, int | None]:
 
 
 def role_options(sc, run_id: str, listen, connect, out: Path, quiet: bool, ready_timeout: float,
-                 expect_logger: bool, record: Path | None, credentials=None, parent_pid: int | None = None) -> dict:
+                 expect_logger: bool, record: Path | None, credentials=None, parent_pid: int | None = None,
+                 bag: Path | None = None) -> dict:
     """What role_main takes: picklable values (they cross a spawn, through its pipe: the
     role's credentials never appear on a command line). The scenario is the validated
     Scenario itself: the launcher (or launch.py --role, in the same process) read and
     checked it once, so no child reads the raw tables again."""
     return {"scenario": sc, "run_id": run_id, "listen": listen, "connect": list(connect),
             "out": str(out), "quiet": quiet, "ready_timeout": ready_timeout, "expect_logger": expect_logger,
-            "record": str(record) if record else None, "credentials": credentials, "parent_pid": parent_pid}
+            "record": str(record) if record else None, "credentials": credentials, "parent_pid": parent_pid,
+            "bag": str(bag) if bag else None}
 
 
 def warm_up(sc) -> None:
@@ -72,7 +74,8 @@ def role_main(role: str, opts: dict) -> int:
                 make_plots_or_warn(Path(opts["out"]))
             return status
         from runtime.logger_process import run_logger
-        return run_logger(sc, record=Path(opts["record"]), out_dir=Path(opts["out"]), **common)
+        return run_logger(sc, record=Path(opts["record"]), out_dir=Path(opts["out"]),
+                          bag=Path(opts["bag"]) if opts.get("bag") else None, **common)
     except PeersMissing as e:
         print(f"{role}: error: {e}", file=sys.stderr)
         return 1

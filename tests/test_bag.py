@@ -351,3 +351,18 @@ def test_launch_bag_flag_writes_a_bag_beside_the_run(tmp_path, capsys):
     with pytest.raises(SystemExit) as e:
         launch.main(["--role", "plant", "--run-id", "x", "--insecure", "--bag"])
     assert e.value.code == 2 and "--bag" in capsys.readouterr().err
+
+
+def test_a_distributed_runs_logger_writes_the_live_bag_of_the_in_process_run(tmp_path):
+    """--bag on a distributed run: the logger writes the bag as it hears the run (plans
+    included), and its poses, inputs and plans are the in-process run's, byte for byte."""
+    args = ["--duration", "0.5", "--particles", "8", "--generations", "3", "--exchange-timeout", "30", "--quiet",
+            "--bag"]
+    for name, extra in (("d", []), ("i", ["--inprocess"])):
+        p = subprocess.run([sys.executable, str(ROOT / "launch.py"), *args, *extra, "--out", str(tmp_path / name)],
+                           cwd=ROOT, capture_output=True, text=True, timeout=180)
+        assert p.returncode == 0, p.stderr
+    d, i = mcap_raw(tmp_path / "d" / "bag"), mcap_raw(tmp_path / "i" / "bag")
+    topics = [f"/robot_{j}/{what}" for j in range(3) for what in ("pose", "cmd_vel", "plan")]
+    assert all(len(d[t]) == 5 for t in topics)
+    assert {t: d[t] for t in topics} == {t: i[t] for t in topics}
