@@ -16,7 +16,7 @@ from dataclasses import fields
 import msgpack
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, assume, example, given, settings
+from hypothesis import HealthCheck, event, example, given, settings
 from hypothesis import strategies as st
 
 import launch
@@ -24,9 +24,9 @@ from broker_free_sim import disturbances, formation, scenario
 from broker_free_sim.codec import _FIELDS, DecodeError, Decoder, RejectLog, encode, wire_size
 from broker_free_sim.faults import FaultConfig, FaultModel, LinkParams
 from broker_free_sim.inbox import Inbox
-from broker_free_sim.messages import KINDS, Best, Bool, Floats, Int, Ints, Plan, Pose, Real
+from broker_free_sim.messages import KINDS, Best, Bool, Floats, Int, Plan, Pose, Real
 from broker_free_sim.runlog import RunLog
-from broker_free_sim.timing import Link, Timing, to_ns
+from broker_free_sim.timing import Link, Timing
 from broker_free_sim.validation import LIMITS, ScenarioError
 from runtime import cli
 from runtime.inprocess import central_faults, run_inprocess
@@ -107,9 +107,7 @@ def message(draw, dec: Decoder, kind: str | None = None):
     cls = KINDS[kind or draw(st.sampled_from(sorted(KINDS)))]
     done = {}
     for name, s in _FIELDS[cls]:
-        done[name] = draw(field_value(dec, name, s, done))
-        if name == "neighbours" and cls.__name__ == "Telemetry":
-            pass  # the per-link counts take their length from it ("=neighbours")
+        done[name] = draw(field_value(dec, name, s, done))  # a later field may take its length from it
     return cls(**done)
 
 
@@ -235,6 +233,20 @@ VALUE = st.recursive(SCALAR, lambda inner: st.one_of(st.lists(inner, max_size=4)
                                                      st.dictionaries(st.sampled_from(["from", "to", "drop", "x",
                                                                                       "center", "radius"]), inner,
                                                                      max_size=3)), max_leaves=8)
+# values that fit their key (so that a fair share of the files load and run)
+FITTING = {"seed": st.integers(0, 2**63 - 1), "duration": st.sampled_from([0.2, 1.0, 60.0]),
+           "robots.count": st.integers(1, 5), "robots.initial": st.just("slots"),
+           "formation.pattern": st.sampled_from(formation.PATTERNS), "graph.kind": st.sampled_from(formation.GRAPHS),
+           "swarm.particles": st.integers(1, 8), "swarm.generations": st.integers(1, 4),
+           "swarm.exchange_every": st.integers(1, 3), "controller": st.sampled_from(["cpso", "dmpc", "central-pso"]),
+           "network.faults.drop": st.sampled_from([0.0, 0.5, 1.0]), "network.faults.delay": st.sampled_from([0.0, 1e-3]),
+           "network.faults.queue": st.integers(0, 3), "network.faults.bandwidth": st.sampled_from([50.0, 1e4]),
+           "mpc.horizon": st.integers(2, 12), "plant.measurement_noise": st.just([0.01, 0.01]),
+           "plant.input_delay": st.integers(0, 3), "swarm.first_step": st.sampled_from(["standstill", "random"]),
+           "reference.kind": st.sampled_from(["circle", "line", "lemniscate", "fixed"]),
+           "network.kill": st.just(["0@0.1"]), "robots.radius": st.sampled_from([0.0, 0.01])}
+CHANGE = st.one_of(st.sampled_from(sorted(FITTING)).flatmap(lambda k: st.tuples(st.just(k), FITTING[k])),
+                   st.tuples(st.sampled_from(KEYS), VALUE))
 # the fields a check of one key may name instead: those it is checked against
 NAMED_WITH = {"dt": ("network.compute_budget", "network.generation_time"),
               "mpc.prediction_dt": ("mpc.omega_max",), "network.mode": ("network.compute_budget",
@@ -282,8 +294,8 @@ def check_tiny_run(sc, out) -> None:
 
 @example(changes=[("robots.count", 1), ("robots.initial_poses", [[0.0, 0.0, 1.5]]),  # a team of one: crashed in
                   ("formation.offsets", [[0.0, 0.0]])])                            # link_prediction_errors
-@settings(max_examples=120, suppress_health_check=[HealthCheck.too_slow, HealthCheck.function_scoped_fixture])
-@given(st.lists(st.tuples(st.sampled_from(KEYS), VALUE), min_size=1, max_size=3))
+@settings(max_examples=150, suppress_health_check=[HealthCheck.too_slow, HealthCheck.function_scoped_fixture])
+@given(st.lists(CHANGE, min_size=1, max_size=3))
 def test_a_scenario_file_loads_or_exits_2_naming_the_key(tmp_path_factory, changes):
     raw = json.loads(json.dumps(PAPER_RAW))
     for key, value in changes:
@@ -302,8 +314,11 @@ def test_a_scenario_file_loads_or_exits_2_naming_the_key(tmp_path_factory, chang
                    (a.endswith(".") and named.startswith(a)) or (named == "file" and a == "base")
                    for a in allowed), (e.field, changes)
         assert f"scenario field '{e.field}'" in str(e) and "expected" in str(e)
+        event("exit 2")
         return
+    event("loads")
     if runs_inprocess(sc):
+        event("ran")
         check_tiny_run(sc, tmp_path_factory.mktemp("run"))
 
 
@@ -353,14 +368,14 @@ def test_flags_exit_2_naming_field_and_flag_or_run(tmp_path_factory, capsys, fla
             code = e.code
     err = capsys.readouterr().err
     assert code in (0, 2), err
+    event(f"exit {code}")
     if code == 2:
         assert not out.exists() or not (out / "summary.json").exists()
         m = re.search(r"scenario field '([^']+)'", err)
         if m:  # a scenario field: named, with the flag that set it
             flag = cli.flag_of(m[1])
-            assert flag is not None and (flag.name, ) in {(n,) for n, _ in flags} | {("duration",), ("particles",),
-                                                                                     ("generations",)}, err
-            assert f"(set by --{flag.name})" in err
+            assert flag is not None and flag.name in {n for n, _ in flags} | {"duration", "particles", "generations"}
+            assert f"(set by --{flag.name})" in err, err
         else:
             assert "error:" in err and "Traceback" not in err
     else:
