@@ -187,10 +187,11 @@ def test_realtime_keeps_the_wall_clock_with_the_paper_swarm(tmp_path):
 
 def test_realtime_with_an_impossible_swarm_counts_misses_and_falls_back(tmp_path):
     """Realtime mode keeps the wall clock, so what it counts is the machine's: here a swarm
-    of 100,000 particles, whose single generation takes far longer (27 ms on this machine)
-    than the 1 ms tick (--speed 100) on any machine, so every control misses its tick and
+    of 20,000 particles (the largest telemetry of 100,000 would not fit a message), whose
+    single generation takes far longer (about 5 ms on this machine) than the 1 ms tick
+    (--speed 100) on any machine, so every control misses its tick and
     every tick runs on the fallback."""
-    csv, s = distributed(tmp_path, "rt", "--duration", "2", "--mode", "realtime", "--particles", "100000",
+    csv, s = distributed(tmp_path, "rt", "--duration", "2", "--mode", "realtime", "--particles", "20000",
                          "--speed", "100")
     assert s["ticks"] == 20 and s["deadline_misses"] == 20 * 3 and s["fallback_ticks"] == s["deadline_misses"]
     assert s["wall_time_s"] >= 19 * 0.1 / 100  # the plant kept the (100x) wall clock, waiting for no one
