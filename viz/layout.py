@@ -8,6 +8,12 @@ and gaps as log10 series; e_T and e_F linear, their axis fitted to the data afte
 first second); message counters as cumulative per-link totals, in a view present only
 when the run has faults or a counter moved. The layout is made once, when the recording
 closes, from what the data showed.
+
+A team of more than PER_ROBOT_MAX robots (colours repeat past tab10's ten, and the viewer
+slows down with hundreds of entities, rerun #7115) is recorded in batches: one entity per
+kind holding every robot (instance j is robot j), per-robot series as the team's min,
+median and max, per-link counters as team totals; only every k-th robot (labelled())
+labelled, and its trail, world plan and swarm end points drawn.
 """
 
 from __future__ import annotations
@@ -21,11 +27,23 @@ COUNTERS = ("dropped", "overflow", "missed")  # anomalies, summed per link over 
 PALETTE = np.array([[31, 119, 180], [255, 127, 14], [44, 160, 44], [214, 39, 40], [148, 103, 189],
                     [140, 86, 75], [227, 119, 194], [127, 127, 127], [188, 189, 34], [23, 190, 207]],
                    dtype=np.uint8)  # matplotlib's tab10, so the PNGs and the viewer agree
+PER_ROBOT_MAX = 10  # robots recorded one entity per robot; a larger team is recorded in batches
+LABELS = 12  # about this many robots labelled in a batched team's views
 
 
 def robot_colors(m: int) -> np.ndarray:
     """(m, 3) uint8 colours, robot j gets tab10[j mod 10]."""
     return PALETTE[np.arange(m) % len(PALETTE)]
+
+
+def batched(scenario: Scenario) -> bool:
+    """Whether the team is recorded in batches (one entity per kind) rather than per robot."""
+    return scenario.robots > PER_ROBOT_MAX
+
+
+def labelled(m: int) -> np.ndarray:
+    """The robots shown in a batched team (labels; world trails and plans; swarm end points): every k-th."""
+    return np.arange(0, m, max(1, -(-m // LABELS)))
 
 
 def lighter(color, f: float = 0.55) -> np.ndarray:
@@ -92,28 +110,37 @@ def blueprint(scenario: Scenario, error_range, counters: list[str]) -> rrb.Bluep
     log = rrb.TextLogView(name="log", origin="log")
     errors = series("errors [m]", ["metrics/e_T", "metrics/e_F"],
                     **({"axis_y": rrb.ScalarAxis(range=error_range, zoom_lock=False)} if error_range else {}))
+    # a batched team: one entity per kind, its lines the team's min, median and max
+    ids = [""] if batched(scenario) else [f"/{j}" for j in range(m)]
+
+    def per(name: str) -> list[str]:  # "robots/*/x": robots/j/x for each robot j, or robots/x
+        return [name.replace("/*", j) for j in ids]
+    stats = " (min, median, max)" if batched(scenario) else ""
     team = [errors, *([series("safety [m]", ["metrics/min_separation", "metrics/safety_distance",
                                               "metrics/min_clearance"])] if scenario.safety.measured else []),
-            series("slot errors [m]", "metrics/slot_error/**"),
+            series("slot errors [m]" + stats, ["metrics/slot_error"] if batched(scenario) else "metrics/slot_error/**"),
             series("log10 closed-loop cost", ["metrics/log10_closed_loop_cost"]),
             series("prediction error [m]", ["metrics/prediction_error"])]
     d = scenario.plant
     if d.input_delay or d.rate_limit is not None:
-        team.append(series("inputs applied and commanded", [f"robots/{j}/{n}_{w}" for j in range(m)
-                                                            for n in ("v", "omega") for w in ("applied", "commanded")]))
+        team.append(series("inputs applied and commanded" + stats,
+                           [p for j in per("robots/*") for n in ("v", "omega") for p in (f"{j}/{n}_applied",
+                                                                                        f"{j}/{n}_commanded")]))
     if scenario.gap_every:
         team.append(series("log10 gaps [%]", "metrics/gaps/**"))
-    swarms = [series("log10 cost", [f"robots/{j}/log10_cost" for j in range(m)]),
-              series("generations per tick", [f"robots/{j}/generations" for j in range(m)]),
-              series("log10 spread", [f"robots/{j}/log10_spread" for j in range(m)]),
-              series("log10 best cost per generation", [f"swarm/{j}/log10_best_cost" for j in range(m)]),
-              series("log10 spread per generation", [f"swarm/{j}/log10_spread" for j in range(m)])]
-    timing = series("time per control step [ms]", [f"robots/{j}/{name}" for j in range(m)
-                                                   for name in ("compute_ms", "wait_ms")])
-    load = series("link load [kbit/s]", [f"links/{i}-{j}/kbit_s" for i, j in links(scenario)])
+    swarms = [series("log10 cost" + stats, per("robots/*/log10_cost")),
+              series("generations per tick" + stats, per("robots/*/generations")),
+              series("log10 spread" + stats, per("robots/*/log10_spread")),
+              series("log10 best cost per generation" + stats, per("swarm/*/log10_best_cost")),
+              series("log10 spread per generation" + stats, per("swarm/*/log10_spread"))]
+    timing = series("time per control step [ms]" + stats, [p for j in per("robots/*")
+                                                            for p in (f"{j}/compute_ms", f"{j}/wait_ms")])
+    load = (series("link load [kbit/s] in per robot" + stats, ["links/kbit_s"]) if batched(scenario) else
+            series("link load [kbit/s]", [f"links/{i}-{j}/kbit_s" for i, j in links(scenario)]))
+    total = "team total" if batched(scenario) else "per link"
     right = [rrb.Tabs(*team, name="team"), rrb.Tabs(*swarms, name="robots"), rrb.Tabs(timing, load, name="timing")]
     if counters:  # one tab per counter that moved; more than 8 series: names on hover, no legend
-        right.append(rrb.Tabs(*(series(f"{c} (cumulative, per link)", [p for p in counters if p.endswith(f"/{c}")])
+        right.append(rrb.Tabs(*(series(f"{c} (cumulative, {total})", [p for p in counters if p.endswith(f"/{c}")])
                                 for c in COUNTERS + ("rejected",) if any(p.endswith(f"/{c}") for p in counters)),
                               name="messages"))
     return rrb.Blueprint(

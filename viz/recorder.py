@@ -14,6 +14,13 @@ stopped early is readable up to its last flush. At close the layout is sent (the
 one in the file: a logger killed outright leaves its data without a layout) and the
 file is compacted (`rerun rrd optimize`: ~10x fewer chunks, so a long run opens fast).
 The file is only ever written here: no viewer, no server.
+
+A large team (viz/layout.py: more than PER_ROBOT_MAX robots) is recorded in batches, so
+the number of entities does not grow with the team: one entity per kind holds every
+robot (instance j is robot j: robots, plans in the frame), each per-robot series
+becomes the team's min, median and max, once every robot has reported its tick (or the
+tick is a flush window old: a robot that died), the per-link counters the team's totals;
+only every k-th robot is labelled, and its trail, world plan and swarm end points drawn.
 """
 
 from __future__ import annotations
@@ -23,6 +30,7 @@ import math
 import os
 import subprocess
 import sys
+import warnings
 from collections import defaultdict
 from pathlib import Path
 
@@ -34,7 +42,7 @@ import rerun.blueprint as rrb
 from broker_free_sim.messages import LINK_COUNTS, Best, Control, TickRecord, State, Telemetry
 from broker_free_sim.model import rollout
 from broker_free_sim.scenario import Scenario
-from viz.layout import COUNTERS, blueprint, lighter, links, robot_colors, slot_spacing
+from viz.layout import COUNTERS, batched, blueprint, labelled, lighter, links, robot_colors, slot_spacing
 
 APPLICATION_ID = "formation-mpc"
 POSE_HISTORY = 64  # ticks of poses kept for controls that arrive after a later state
@@ -50,6 +58,17 @@ SCALARS = rr.Scalars.descriptor_scalars()
 POSITIONS, STRIPS = rr.Points2D.descriptor_positions(), rr.LineStrips2D.descriptor_strips()
 ORIGINS, VECTORS = rr.Arrows2D.descriptor_origins(), rr.Arrows2D.descriptor_vectors()
 STRIP_TYPE = rr.components.LineStrip2DBatch(np.zeros((1, 1, 2))).as_arrow_array().type
+STATS = ("min", "median", "max")  # a batched team's series: three lines over the robots
+# A batched team's series (entity: what its lines are called, colour), the min and max lighter than the median.
+TEAM_SERIES = {"metrics/slot_error": ("slot error", (31, 119, 180)), "robots/log10_cost": ("cost", (31, 119, 180)),
+               "robots/log10_spread": ("spread", (44, 160, 44)), "robots/generations": ("generations", (31, 119, 180)),
+               "swarm/log10_best_cost": ("best cost", (31, 119, 180)), "swarm/log10_spread": ("spread", (44, 160, 44)),
+               "robots/compute_ms": ("compute", (31, 119, 180)), "robots/wait_ms": ("wait", (255, 127, 14)),
+               "links/kbit_s": ("kbit/s in", (148, 103, 189)),
+               "robots/v_applied": ("v applied", (31, 119, 180)),
+               "robots/v_commanded": ("v commanded", (174, 199, 232)),
+               "robots/omega_applied": ("omega applied", (214, 39, 40)),
+               "robots/omega_commanded": ("omega commanded", (255, 152, 150))}
 
 # ---------------------------------------------------------------- columns
 
@@ -59,20 +78,50 @@ def _scalars(values: np.ndarray) -> list[rr.ComponentColumn]:
     return [rr.ComponentColumn(SCALARS, rr.components.ScalarBatch(values))]
 
 
-def _strips(strips) -> rr.ComponentColumn:
-    """A LineStrips2D column, one strip per row: an (F, n, 2) array, or F arrays (n_i, 2) of any lengths.
+def _strips(strips, lengths=None) -> rr.ComponentColumn:
+    """A LineStrips2D column, one strip per row: an (F, n, 2) array, or F arrays (n_i, 2) of any lengths;
+    with `lengths`, that many strips a row.
 
     Strips of different lengths go into one Arrow list array by offsets; Rerun's own
     conversion of a list of strips converts them one by one, ~10x slower.
     """
     if isinstance(strips, np.ndarray):
-        return rr.ComponentColumn(STRIPS, rr.components.LineStrip2DBatch(strips))
+        return rr.ComponentColumn(STRIPS, rr.components.LineStrip2DBatch(strips), lengths=lengths)
     offsets = np.zeros(len(strips) + 1, np.int32)
     np.cumsum([len(s) for s in strips], out=offsets[1:])
     points = pa.FixedSizeListArray.from_arrays(np.concatenate(strips).astype(np.float32).ravel(),
                                                type=STRIP_TYPE.value_type)
     return rr.ComponentColumn(STRIPS, rr.components.LineStrip2DBatch(
-        pa.ListArray.from_arrays(offsets, points, type=STRIP_TYPE)))
+        pa.ListArray.from_arrays(offsets, points, type=STRIP_TYPE)), lengths=lengths)
+
+
+def _positions(descriptor, xy: np.ndarray) -> rr.ComponentColumn:
+    """A column of (F, n, 2) points or vectors: n a row."""
+    batch = (rr.components.Vector2DBatch if descriptor is VECTORS else rr.components.Position2DBatch)
+    return rr.ComponentColumn(descriptor, batch(xy.reshape(-1, 2)), lengths=np.full(len(xy), xy.shape[1]))
+
+
+def _stat_column(values: np.ndarray) -> list[rr.ComponentColumn]:
+    """A Scalars column of (F, 3) min, median and max: three series."""
+    return [rr.ComponentColumn(SCALARS, rr.components.ScalarBatch(values.ravel()), lengths=np.full(len(values), 3))]
+
+
+def _stats(values: np.ndarray) -> np.ndarray:
+    """Min, median and max over the last axis of the finite values; NaN (a gap) where there are none."""
+    v = np.where(np.isfinite(values), values, np.nan)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # an all-NaN slice
+        return np.stack([np.nanmin(v, -1), np.nanmedian(v, -1), np.nanmax(v, -1)], -1)
+
+
+class _TeamTick:
+    """A batched team's values of one tick, kept until every robot has reported it."""
+
+    def __init__(self, m: int):
+        self.values: dict[str, np.ndarray] = defaultdict(lambda: np.full(m, np.nan))  # by series, robot j's at j
+        self.totals: dict[str, int] = {}  # team totals (cumulative counters) after the tick's latest report
+        self.generations: list[tuple[np.ndarray, np.ndarray]] = []  # (best cost, spread) per robot, by generation
+        self.reports = 0  # controls and telemetries: 2 m complete the tick
 
 
 def _log10(x: float) -> float:
@@ -133,6 +182,19 @@ class Recorder:
         self.plan_rows: list[list[tuple]] = [[] for _ in range(m)]
         self.generation_rows: list[list[tuple]] = [[] for _ in range(m)]
         self.indexes: dict[bytes, list[rr.TimeColumn]] = {}  # time columns by ticks, within one flush
+        # A batched team (one entity per kind): its series' rows as (tick, min/median/max), its
+        # ticks until complete, each robot's newest plan, told pose and swarm end points.
+        self.batched, self.shown = batched(scenario), labelled(m)  # shown: labelled; trail, world plan, swarm
+        self.stat_rows: dict[str, list[tuple[int, np.ndarray]]] = defaultdict(list)
+        self.team_ticks: dict[int, _TeamTick] = {}
+        self.team_sent: set[int] = set()  # ticks whose team rows are out: a later report is left out
+        self.team_counts = dict.fromkeys(COUNTERS, 0)  # over every link, over the run
+        self.team_generation_rows: list[tuple[int, np.ndarray, np.ndarray]] = []  # (tick, (m, g) costs, spreads)
+        self.plan_now: list[tuple | None] = [None] * m  # (tick, world, frame)
+        self.plan_batch_rows: list[tuple[int, list, list]] = []
+        self.told = self.poses[:, :2].copy()
+        self.ends_now: list[tuple | None] = [None] * m  # (world, frame)
+        self.ends_fresh = False
         self._log_static()
         sw = scenario.swarm
         self.info(f"scenario {scenario.name}: {m} robots, {scenario.controller}, swarm {sw.particles} particles x "
@@ -168,7 +230,7 @@ class Recorder:
         if self.closed:
             return
         try:
-            self._send_rows()
+            self._send_rows(final=True)
             if summary is not None:
                 self.info("summary\n" + json.dumps(summary, indent=2, default=str), tick=self.last_tick)
             self.rec.send_blueprint(self.final_blueprint(), make_active=True, make_default=True)
@@ -183,10 +245,15 @@ class Recorder:
         """The layout with what the data showed: e_T/e_F's range after the first second, and
         the message counters that moved."""
         top = self.errors_after_1s
-        moved = [f"links/{i}-{j}/{c}" for (i, j), totals in self.totals.items() for c, n in totals.items() if n]
-        moved += [f"robots/{j}/rejected" for j in range(self.m) if self.rejected[j]]
+        if self.batched:  # the team's totals
+            moved = [f"links/{c}" for c, n in self.team_counts.items() if n]
+            moved += ["robots/rejected"] if self.rejected.any() else []
+        else:
+            moved = [f"links/{i}-{j}/{c}" for (i, j), totals in self.totals.items() for c, n in totals.items() if n]
+            moved += [f"robots/{j}/rejected" for j in range(self.m) if self.rejected[j]]
         if not self.scenario.network.faults.is_null and not moved:  # faults but nothing counted: show the zeros
-            moved = [f"links/{i}-{j}/{c}" for i, j in self.links for c in COUNTERS]
+            moved = ([f"links/{c}" for c in COUNTERS] if self.batched else
+                     [f"links/{i}-{j}/{c}" for i, j in self.links for c in COUNTERS])
         return blueprint(self.scenario, error_range=(0.0, 1.15 * top) if top > 0 else None, counters=moved)
 
     def __enter__(self) -> "Recorder":
@@ -200,8 +267,11 @@ class Recorder:
         """A robot's pose as it is told: with measurement noise not the truth (the tick
         record brings that), drawn beside it; its plan starts from it."""
         if self.told_apart:
-            self._set_time(s.tick)
-            self.rec.log(f"world/measured/{s.robot}", rr.Points2D([s.pose[:2]]))
+            if self.batched:  # drawn with the tick's record
+                self.told[s.robot] = s.pose[:2]
+            else:
+                self._set_time(s.tick)
+                self.rec.log(f"world/measured/{s.robot}", rr.Points2D([s.pose[:2]]))
             self._set_pose_for_plans(s.robot, s.tick, s.pose)
         else:
             self._set_pose(s.robot, s.tick, s.pose)
@@ -213,7 +283,11 @@ class Recorder:
             self._see(b.tick)
 
     def _on_control(self, c: Control) -> None:
-        self.scalar_rows[f"robots/{c.robot}/log10_cost"].append((c.tick, _log10(c.cost)))
+        if not self.batched:
+            self.scalar_rows[f"robots/{c.robot}/log10_cost"].append((c.tick, _log10(c.cost)))
+        elif (team := self._team(c.tick)) is not None:
+            team.values["robots/log10_cost"][c.robot] = _log10(c.cost)
+            team.reports += 1
         pose = (self.plan_pose_at if self.told_apart else self.pose_at)[c.robot].get(c.tick)
         if pose is not None:
             self._add_plan(c, pose)
@@ -222,6 +296,8 @@ class Recorder:
         self._see(c.tick)
 
     def _on_telemetry(self, t: Telemetry) -> None:
+        if self.batched:
+            return self._on_team_telemetry(t)
         j, k = t.robot, t.tick
         rows = self.scalar_rows
         if len(t.spread):
@@ -250,6 +326,46 @@ class Recorder:
             self.rec.log(f"frame/swarm/{j}", rr.Points2D.from_fields(positions=ends - ref_end))
         self._see(k)
 
+    def _on_team_telemetry(self, t: Telemetry) -> None:
+        """A batched team's telemetry: robot j's values into its tick's, the team's counters,
+        its swarm's end points kept for the tick's record."""
+        j, k = t.robot, t.tick
+        known = [n for n, sender in enumerate(t.neighbours.tolist()) if (sender, j) in self.totals]
+        for n in known:
+            totals = self.totals[(int(t.neighbours[n]), j)]
+            for c in COUNTERS:
+                totals[c] += int(getattr(t, c)[n])
+        for c in COUNTERS:
+            self.team_counts[c] += int(getattr(t, c)[known].sum())
+        self.rejected[j] += t.rejected
+        team = self._team(k)
+        if team is not None:
+            v = team.values
+            if len(t.spread):
+                v["robots/log10_spread"][j] = _log10(float(t.spread[-1]))
+            v["robots/compute_ms"][j], v["robots/wait_ms"][j] = 1e3 * t.compute_s, 1e3 * t.wait_s
+            if t.iterations:
+                v["robots/generations"][j] = t.iterations
+            v["links/kbit_s"][j] = 8e-3 * int(t.bytes[known].sum()) / self.dt
+            team.totals = {**{f"links/{c}": n for c, n in self.team_counts.items()},
+                           "robots/rejected": int(self.rejected.sum())}
+            if len(t.best_cost):
+                team.generations.append((np.asarray(t.best_cost, float), np.asarray(t.spread, float)))
+            team.reports += 1
+        if len(t.endpoints):
+            ends = np.asarray(t.endpoints, float)[:, :2]
+            ref_end = self.scenario.reference.poses(k * self.dt + (self.horizon - 1) * self.prediction_dt)[:2]
+            self.ends_now[j], self.ends_fresh = (ends, ends - ref_end), True
+        self._see(k)
+
+    def _team(self, k: int) -> _TeamTick | None:
+        """Tick k's team values; None once its rows are out."""
+        if k in self.team_sent:
+            return None
+        if k not in self.team_ticks:
+            self.team_ticks[k] = _TeamTick(self.m)
+        return self.team_ticks[k]
+
     def _on_record(self, mt: TickRecord) -> None:
         k = mt.tick
         for j in range(self.m):
@@ -264,8 +380,11 @@ class Recorder:
         for name, value in (("e_T", mt.e_T), ("e_F", mt.e_F), ("prediction_error", _nanmean(mt.prediction_error)),
                             ("log10_closed_loop_cost", _log10(mt.closed_loop_cost))):
             rows[f"metrics/{name}"].append((k, value))
-        for j, e in enumerate(np.asarray(mt.slot_error, float).tolist()):
-            rows[f"metrics/slot_error/{j}"].append((k, e))
+        if self.batched:
+            self.stat_rows["metrics/slot_error"].append((k, _stats(np.asarray(mt.slot_error, float))))
+        else:
+            for j, e in enumerate(np.asarray(mt.slot_error, float).tolist()):
+                rows[f"metrics/slot_error/{j}"].append((k, e))
         for name in ("optimality", "potential", "nash"):
             gap = getattr(mt, f"{name}_gap")
             if not math.isnan(gap):
@@ -275,15 +394,40 @@ class Recorder:
         if self.scenario.safety.measured:
             self._on_safety(k, mt, ref)
         d = self.scenario.plant
-        if d.input_delay or d.rate_limit is not None:  # what the plant applied beside what was asked for
+        if (d.input_delay or d.rate_limit is not None) and self.batched:
+            for n, name in enumerate(("v", "omega")):
+                self.stat_rows[f"robots/{name}_applied"].append((k, _stats(np.asarray(mt.inputs, float)[:, n])))
+                self.stat_rows[f"robots/{name}_commanded"].append((k, _stats(np.asarray(mt.commanded, float)[:, n])))
+        elif d.input_delay or d.rate_limit is not None:  # what the plant applied beside what was asked for
             for j in range(self.m):
                 for n, name in enumerate(("v", "omega")):
                     rows[f"robots/{j}/{name}_applied"].append((k, float(mt.inputs[j, n])))
                     rows[f"robots/{j}/{name}_commanded"].append((k, float(mt.commanded[j, n])))
+        if self.batched:
+            self._on_team_record(k)
         self._see(k)
         if k + 1 >= self.next_flush:  # the metrics close a tick: ticks < k + 1 are complete
             self.flush()
             self.next_flush = k + 1 + self.flush_ticks
+
+    def _on_team_record(self, k: int) -> None:
+        """A batched team at tick k: the newest plans (in the world the shown robots'); told poses
+        and the shown robots' swarm end points, logged at once."""
+        none = np.zeros((0, 2))  # no plan yet: an empty strip keeps instance j robot j's
+        self.plan_batch_rows.append((k, [p[1] if p else none for p in (self.plan_now[j] for j in self.shown)],
+                                     [p[2] if p else none for p in self.plan_now]))
+        if self.told_apart:
+            self._set_time(k)
+            self.rec.log("world/measured", rr.Points2D(self.told))
+        if self.ends_fresh:
+            self.ends_fresh = False
+            have = [j for j in self.shown if self.ends_now[j] is not None]
+            colors = np.repeat([lighter(c, 0.3) for c in robot_colors(self.m)[have]],
+                               [len(self.ends_now[j][0]) for j in have], axis=0)
+            self._set_time(k)
+            for tree, view in (("world", 0), ("frame", 1)):
+                self.rec.log(f"{tree}/swarm", rr.Points2D(np.concatenate([self.ends_now[j][view] for j in have]),
+                                                          colors=colors, radii=rr.Radius.ui_points(1.5)))
 
     def _on_safety(self, k: int, mt: TickRecord, ref: np.ndarray) -> None:
         """The safety series, each collision as a warning, the obstacles in the formation's frame."""
@@ -339,7 +483,7 @@ class Recorder:
         if len(sc.safety.obstacles):
             self._log_obstacles("world/obstacles", sc.safety.obstacles, np.zeros(2), static=True)
         body = sc.safety.radius  # robots drawn as bodies of their radius, else as dots
-        for j in range(m):
+        for j in range(0 if self.batched else m):
             c = [colors[j]]
             rec.log(f"world/robots/{j}", rr.Points2D.from_fields(colors=c, radii=body or rr.Radius.ui_points(4.0)),
                     rr.Arrows2D.from_fields(colors=c, radii=rr.Radius.ui_points(1.5)),
@@ -371,7 +515,10 @@ class Recorder:
                                                                        radii=rr.Radius.ui_points(3.0)), static=True)
             for path, (color, name, width) in styles.items():
                 rec.log(path, rr.SeriesLines(colors=color, names=name, widths=width), static=True)
-        for i, j in self.links:  # a link in its receiver's colour, lighter for each further sender
+        if self.batched:
+            self._log_static_team(colors, body)
+        # a link in its receiver's colour, lighter for each further sender (a batched team: team totals)
+        for i, j in [] if self.batched else self.links:
             shade = lighter(colors[j], 0.45 * sc.neighbours[j].index(i) / max(1, len(sc.neighbours[j]) - 1))
             for c in COUNTERS + ("kbit_s",):
                 rec.log(f"links/{i}-{j}/{c}", rr.SeriesLines(colors=[shade], names=f"{i}→{j} {c}", widths=1.5),
@@ -387,6 +534,34 @@ class Recorder:
                                   ("metrics/min_clearance", [44, 160, 44], "smallest clearance")):
             rec.log(path, rr.SeriesLines(colors=[color], names=name, widths=1.5), static=True)
 
+    def _log_static_team(self, colors: np.ndarray, body: float) -> None:
+        """A batched team's colours by instance (robot j's at j), labels of the shown robots, series styles."""
+        rec, m, light = self.rec, self.m, lighter(colors, 0.4)
+        radius = body or rr.Radius.ui_points(4.0)
+        rec.log("world/robots", rr.Points2D.from_fields(colors=colors, radii=radius),
+                rr.Arrows2D.from_fields(colors=colors, radii=rr.Radius.ui_points(1.0)), static=True)
+        rec.log("world/trails", rr.LineStrips2D.from_fields(colors=colors[self.shown], radii=rr.Radius.ui_points(1.0)),
+                static=True)
+        # every robot's label on hover; the shown ones' drawn (the viewer hides the labels of a large batch)
+        rec.log("frame/robots", rr.Points2D.from_fields(colors=colors, labels=[f"robot {j}" for j in range(m)],
+                                                        show_labels=False, radii=body or rr.Radius.ui_points(5.0)),
+                rr.Arrows2D.from_fields(colors=colors, radii=rr.Radius.ui_points(1.5)),
+                rr.LineStrips2D.from_fields(colors=light, radii=rr.Radius.ui_points(1.0)), static=True)
+        rec.log("frame/robots/labels", rr.Points2D.from_fields(
+            colors=colors[self.shown], radii=rr.Radius.ui_points(1.0), labels=[f"robot {j}" for j in self.shown],
+            show_labels=True), static=True)
+        for tree, shown in (("world", self.shown), ("frame", slice(None))):
+            rec.log(f"{tree}/plans", rr.LineStrips2D.from_fields(colors=colors[shown], radii=rr.Radius.ui_points(1.0)),
+                    static=True)
+        if self.told_apart:
+            rec.log("world/measured", rr.Points2D.from_fields(colors=lighter(colors, 0.5),
+                                                              radii=rr.Radius.ui_points(2.0)), static=True)
+        for path, (name, color) in TEAM_SERIES.items():
+            rec.log(path, rr.SeriesLines(colors=[lighter(color, 0.5), color, lighter(color, 0.5)],
+                                         names=[f"{name} {s}" for s in STATS], widths=[1.0, 2.0, 1.0]), static=True)
+        for path, name in [(f"links/{c}", f"{c}, all links") for c in COUNTERS] + [("robots/rejected", "rejected")]:
+            rec.log(path, rr.SeriesLines(colors=[[214, 39, 40]], names=name, widths=1.5), static=True)
+
     def _index(self, ticks) -> list[rr.TimeColumn]:
         """The tick and sim_time columns of rows at these ticks; shared by the series of one flush."""
         ticks = np.asarray(ticks, dtype=np.int64)
@@ -396,10 +571,14 @@ class Recorder:
                                  rr.TimeColumn("sim_time", duration=ticks * self.dt)]
         return self.indexes[key]
 
-    def _send_rows(self) -> None:
-        """Every buffered row, one `send_columns` call per entity."""
+    def _send_rows(self, final: bool = False) -> None:
+        """Every buffered row, one `send_columns` call per entity (a batched team's ticks once
+        complete, or old, or `final`)."""
         send = self.rec.send_columns
         self.indexes.clear()
+        if self.batched:
+            self._close_team_ticks(final)
+            self._send_stats()
         rows, self.scalar_rows = self.scalar_rows, defaultdict(list)
         for path, series in rows.items():
             ticks, values = np.array(series, dtype=float).T
@@ -412,7 +591,9 @@ class Recorder:
             index = self._index(ticks)
             xy, heading, ref = np.stack(xy), np.stack(heading), np.stack(ref)
             rel = xy - ref[:, None, :]
-            for j in range(self.m):
+            if self.batched:
+                self._send_team_world(index, xy, heading, rel, trails, frame_trails)
+            for j in range(0 if self.batched else self.m):
                 for tree, pos, trail in (("world", xy, trails), ("frame", rel, frame_trails)):
                     points = rr.components.Position2DBatch(pos[:, j])
                     columns = [rr.ComponentColumn(POSITIONS, points), rr.ComponentColumn(ORIGINS, points),
@@ -426,6 +607,12 @@ class Recorder:
             send("frame/polygon", indexes=index, columns=[_strips(rel[:, self.closing])])
             desired = (ref[:, None, :] + self.offsets)[:, self.closing]
             send("world/formation/desired", indexes=index, columns=[_strips(desired)])
+        if self.plan_batch_rows:
+            plans, self.plan_batch_rows = self.plan_batch_rows, []
+            index = self._index([k for k, _, _ in plans])
+            for tree, view in (("world", 1), ("frame", 2)):
+                strips = _strips([s for row in plans for s in row[view]], np.full(len(plans), len(plans[0][view])))
+                send(f"{tree}/plans", indexes=index, columns=[strips])
         for j in range(self.m):
             if self.plan_rows[j]:
                 ticks, states, frame_states = zip(*self.plan_rows[j])
@@ -435,6 +622,61 @@ class Recorder:
                 send(f"frame/plans/{j}", indexes=index, columns=[_strips(np.stack(frame_states))])
             if self.generation_rows[j]:
                 self._send_generations(j)
+
+    def _send_team_world(self, index, xy, heading, rel, trails, frame_trails) -> None:
+        """A batched team's rows of (F, m, 2) positions, headings and trails: every robot in one entity a view,
+        the labels and world trails of the shown robots."""
+        send, n, shown = self.rec.send_columns, len(xy), self.shown
+        for tree, pos in (("world", xy), ("frame", rel)):
+            columns = [_positions(POSITIONS, pos), _positions(ORIGINS, pos), _positions(VECTORS, heading)]
+            if tree == "frame" and frame_trails[0] is not None:
+                columns.append(_strips([s for tr in frame_trails for s in tr.transpose(1, 0, 2)], np.full(n, self.m)))
+            send(f"{tree}/robots", indexes=index, columns=columns)
+        send("frame/robots/labels", indexes=index, columns=[_positions(POSITIONS, rel[:, shown])])
+        if trails[0] is not None:
+            strips = _strips([s for tr in trails for s in tr[:, shown].transpose(1, 0, 2)], np.full(n, len(shown)))
+            send("world/trails", indexes=index, columns=[strips])
+
+    def _close_team_ticks(self, final: bool) -> None:
+        """A batched team's complete ticks (every robot's control and telemetry), those a flush
+        window old (a robot that died) and, at close, all: into rows of min, median and max."""
+        done = sorted(k for k, team in self.team_ticks.items()
+                      if final or team.reports >= 2 * self.m or k < self.last_tick - self.flush_ticks)
+        for k in done:
+            team = self.team_ticks.pop(k)
+            self.team_sent.add(k)
+            for name, values in team.values.items():
+                self.stat_rows[name].append((k, _stats(values)))
+            for name, total in team.totals.items():
+                self.scalar_rows[name].append((k, total))
+            if team.generations:
+                costs, spreads = (np.full((len(team.generations), self.generations), np.nan) for _ in range(2))
+                for r, (c, sp) in enumerate(team.generations):
+                    costs[r, :len(c)], spreads[r, :len(sp)] = c, sp
+                self.team_generation_rows.append((k, costs, spreads))
+
+    def _send_stats(self) -> None:
+        """A batched team's series: three values a row (min, median, max), by tick and by generation."""
+        rows, self.stat_rows = self.stat_rows, defaultdict(list)
+        for path, series in rows.items():
+            ticks, values = np.array([k for k, _ in series]), np.stack([v for _, v in series])
+            keep = np.isfinite(values).all(axis=1)
+            if keep.any():
+                self.rec.send_columns(path, indexes=self._index(ticks[keep]), columns=_stat_column(values[keep]))
+        if not self.team_generation_rows:
+            return
+        rows, self.team_generation_rows = self.team_generation_rows, []
+        g = self.generations
+        generation = np.concatenate([k * g + np.arange(g) for k, _, _ in rows])
+        seconds = np.concatenate([(k + np.arange(g) / g) * self.dt for k, _, _ in rows])
+        for name, view in (("log10_best_cost", 1), ("log10_spread", 2)):
+            with np.errstate(divide="ignore", invalid="ignore"):
+                values = np.concatenate([_stats(np.log10(row[view]).T) for row in rows])  # (generations, 3)
+            keep = np.isfinite(values).all(axis=1)
+            if keep.any():
+                self.rec.send_columns(f"swarm/{name}", indexes=[
+                    rr.TimeColumn("generation", sequence=generation[keep]),
+                    rr.TimeColumn("sim_time", duration=seconds[keep])], columns=_stat_column(values[keep]))
 
     def _send_generations(self, j: int) -> None:
         """Robot j's best cost and spread after each generation, on the global generation index."""
@@ -517,7 +759,10 @@ class Recorder:
         in the frame, each relative to the reference point at its own time."""
         states = rollout(pose, c.plan, self.prediction_dt)[:, :2]
         ref = self.scenario.reference.poses(c.tick * self.dt + np.arange(self.horizon) * self.prediction_dt)[:, :2]
-        self.plan_rows[c.robot].append((c.tick, states, states - ref))
+        if not self.batched:
+            self.plan_rows[c.robot].append((c.tick, states, states - ref))
+        elif self.plan_now[c.robot] is None or self.plan_now[c.robot][0] <= c.tick:  # drawn with the next record
+            self.plan_now[c.robot] = (c.tick, states, states - ref)
 
     def _push_trail(self, xy: np.ndarray, ref: np.ndarray):
         """Append this tick's positions; copies of the last `trail` of them (n, M, 2) in the
