@@ -424,3 +424,73 @@ def test_a_recording_with_bodies_obstacles_and_disturbances_shows_them(tmp_path)
     assert "safety [m]" in views and "inputs applied and commanded" in views
     texts = [str(v) for ch in series["/log"] for v in ch.to_record_batch().column("TextLog:text").to_pylist()]
     assert any("collision at tick 0: robot 0 and obstacle" in t for t in texts)  # robot 0 starts in the wall
+
+
+def test_a_large_team_is_recorded_in_few_entities_and_keeps_every_robots_pose(tmp_path):
+    """Past viz.layout.PER_ROBOT_MAX robots one entity per kind holds the whole team (instance j is robot j):
+    the per-robot layout gave 679 entities for these 24 robots, and the viewer slows down with hundreds."""
+    sc = scenario.load(None, {"duration": 0.6, "swarm.particles": 10, "swarm.generations": 4, "robots.count": 24,
+                              "graph.kind": "ring", "formation.pattern": "polygon"})
+    path = tmp_path / "team.rrd"
+    run, messages = InProcessRun(sc), []
+    recorder = Recorder(sc, path, "team")
+    try:
+        run.bus.subscribe("**", recorder.log_message)
+        run.bus.subscribe("**", messages.append)
+        run.run()
+    finally:
+        recorder.close()
+    assert len({ch.entity_path for ch in RrdReader(path).stream().to_chunks()}) <= 64
+    series = temporal(path)
+    records = {msg.tick: msg for msg in messages if type(msg) is TickRecord}
+    assert index_values(series["/world/robots"], "tick") == list(range(sc.ticks))
+    k = 4
+    ref = records[k].reference[:2]
+    for entity, origin in (("/world/robots", 0.0), ("/frame/robots", ref)):
+        positions = value_at(series[entity], k, "Points2D:positions")
+        assert np.allclose(positions, records[k].poses[:, :2] - origin, atol=1e-6), entity  # all 24, robot j at j
+    plans = value_at(series["/frame/plans"], k, "LineStrips2D:strips")
+    control = next(msg for msg in messages if type(msg) is Control and msg.robot == 17 and msg.tick == k)
+    horizon = sc.reference.poses(k * sc.dt + np.arange(sc.mpc.horizon) * sc.mpc.prediction_dt)[:, :2]
+    assert len(plans) == sc.robots
+    assert np.allclose(plans[17], rollout(records[k].poses[17], control.plan, sc.mpc.prediction_dt)[:, :2] - horizon,
+                       atol=1e-5)
+    # per-robot series as the team's min, median and max, every tick
+    costs = [np.log10(msg.cost) for msg in messages if type(msg) is Control and msg.tick == k]
+    assert len(costs) == sc.robots
+    for entity, values in (("/robots/log10_cost", costs), ("/metrics/slot_error", records[k].slot_error)):
+        assert index_values(series[entity], "tick") == list(range(sc.ticks)), entity
+        assert np.allclose(value_at(series[entity], k, "Scalars:scalars"),
+                           [np.min(values), np.median(values), np.max(values)]), entity
+    static = {ch.entity_path: ch.to_record_batch() for ch in RrdReader(path).stream().to_chunks() if ch.is_static}
+    labels = static["/frame/robots/labels"].column("Points2D:labels").to_pylist()[0]
+    assert 6 <= len(labels) <= 12 and labels[:2] == ["robot 0", "robot 2"]  # every other robot of 24
+    assert len(value_at(series["/frame/robots/labels"], k, "Points2D:positions")) == len(labels)
+    views = final_views(path)
+    assert views["log10 cost (min, median, max)"]["ViewContents:query"] == ["robots/log10_cost"]
+    assert views["link load [kbit/s] in per robot (min, median, max)"]["ViewContents:query"] == ["links/kbit_s"]
+
+
+@pytest.mark.filterwarnings("ignore:RRD file has no footer")
+def test_a_large_teams_tick_is_recorded_when_a_robot_stops_reporting(tmp_path):
+    """A tick's team values wait for every robot; one that never reports (dead) holds them back
+    at most a flush window, and the others' values are the team's."""
+    sc = scenario.load(None, {"duration": 1.2, "robots.count": 12, "graph.kind": "ring",
+                              "formation.pattern": "polygon"})
+    rec = Recorder(sc, tmp_path / "dead.rrd", "dead", flush_ticks=3)
+    costs = {}
+    for k in range(sc.ticks):
+        for j in range(sc.robots):
+            if j != 5:  # robot 5 is dead: no control, no telemetry
+                costs[k, j] = 0.1 * (k + 1) * (j + 1)
+                rec.log_message(Control(j, k, 0.0, 0.0, np.zeros(2 * sc.mpc.horizon - 2), costs[k, j],
+                                        np.zeros((2, 10, 2))))
+        rec.log_message(record(sc, k, sc.initial_poses))
+    rec.flush()
+    flushed = index_values(temporal(tmp_path / "dead.rrd")["/robots/log10_cost"], "tick")
+    assert flushed and flushed == list(range(len(flushed))) and len(flushed) < sc.ticks
+    rec.close()
+    chunks = temporal(tmp_path / "dead.rrd")["/robots/log10_cost"]
+    assert index_values(chunks, "tick") == list(range(sc.ticks))
+    alive = np.log10([costs[7, j] for j in range(sc.robots) if j != 5])
+    assert np.allclose(value_at(chunks, 7, "Scalars:scalars"), [alive.min(), np.median(alive), alive.max()])
