@@ -30,6 +30,8 @@ import time
 
 import zenoh
 
+from broker_free_sim.validation import LIMITS
+
 ALIVE = "alive"  # an inbound event: ("alive", name, is_alive)
 MESSAGE = "msg"  # an inbound event: ("msg", relative key, payload bytes)
 CHANNEL_SIZE = 4096  # samples a subscriber's channel holds; a full one holds Zenoh's receive thread back
@@ -65,6 +67,10 @@ def zenoh_config(listen: str | None, connect=(), lease_ms: int = 1000, credentia
     (runtime.credentials) the peer speaks mutual TLS only (tls/ endpoints) and applies
     the run's `access` control rules; without, plain TCP and no rules (--insecure).
 
+    No shared memory: a run's messages (at most a few kB) gain nothing from it, and each
+    restarted agent left its segments mapped in the plant (about 20 MB a restart in a soak)
+    and files in /dev/shm after the run.
+
     Not used: Zenoh's low-latency transport (transport/unicast/lowlatency). It shortened
     the paper scenario's step by about 10 % here, but with it 25 peers started together
     (a ring of 24 robots) formed an incomplete mesh, 10-15 peers missing links after
@@ -76,7 +82,8 @@ def zenoh_config(listen: str | None, connect=(), lease_ms: int = 1000, credentia
         "connect": {"endpoints": list(connect),
                     "retry": {"period_init_ms": 50, "period_max_ms": 500, "period_increase_factor": 1.5}},
         "scouting": {"multicast": {"enabled": False}, "delay": 0, "gossip": {"enabled": False}},
-        "transport": {"link": {"tx": {"lease": lease_ms}, "rx": {"max_message_size": 1 << 20}}},
+        "transport": {"link": {"tx": {"lease": lease_ms}, "rx": {"max_message_size": LIMITS.message_bytes}},
+                      "shared_memory": {"enabled": False}},
     }
     if credentials is not None:
         conf["transport"]["link"].update(protocols=["tls"], tls=credentials.tls())

@@ -37,7 +37,7 @@ def test_fault_flags_set_their_fields_in_scenario_units():
 def test_every_flag_sets_a_field_the_scenario_knows():
     good = {"duration": "3", "controller": "cpso", "gap-every": "7", "seed": "4", "particles": "5", "generations": "6",
             "exchange-every": "3", "robots": "4",
-            "formation": "line", "graph": "ring", "mode": "async", "exchange-timeout": "2", "control-timeout": "3",
+            "formation": "line", "graph": "nearest", "nearest": "2", "mode": "async", "exchange-timeout": "2", "control-timeout": "3",
             "delay": "1", "jitter": "1", "jitter-distribution": "normal", "drop": "0.2", "burst": ["0.1", "0.5"],
             "partition": "0|1@0-1", "kill": "1@2", "restart": "1@3", "speed": "2", "budget": "50",
             "generation-time": "2", "bandwidth": "250", "queue": "4", "neighbour-seeds": "current",
@@ -51,7 +51,8 @@ def test_every_flag_sets_a_field_the_scenario_knows():
     assert (sc.duration, sc.controller, sc.gap_every, sc.seed, sc.swarm.particles, sc.swarm.generations,
             sc.swarm.exchange_every, sc.robots) == (3.0, "cpso", 7, 4, 5, 6, 3, 4)
     assert (sc.formation_name, sc.graph_name, net.mode, net.exchange_timeout, net.control_timeout) == (
-        "line", "ring", "async", 2.0, 3.0)
+        "line", "nearest", "async", 2.0, 3.0)
+    assert sc.neighbours == ((1, 2), (0, 2, 3), (0, 1, 3), (1, 2))  # each robot's 2 nearest slots, both ways
     assert sc.swarm.neighbour_seeds == "current" and sc.params["dmpc"] == {"iterations": 7, "relaxation": 0.8}
     assert sc.swarm.first_step == "random"
     assert sc.plant.to_dict() == {"process_noise": [0.001, 0.002], "measurement_noise": [0.003, 0.004],
