@@ -93,7 +93,7 @@ def test_no_secret_in_argv_environment_or_outputs(tmp_path):
     out = tmp_path / "rec"
     with running(out, "--duration", "3", *SMALL, min_ticks=3) as (p, pids):
         children = {role: pid for role, pid in pids.items() if role != "launcher"}
-        assert set(children) == {"plant", "agent:0", "agent:1", "agent:2", "logger"}
+        assert set(children) == {"fork server", "plant", "agent:0", "agent:1", "agent:2", "logger"}
         for role, pid in children.items():
             for what in ("cmdline", "environ"):
                 with open(f"/proc/{pid}/{what}", "rb") as f:

@@ -22,13 +22,12 @@ import numpy as np
 import rerun.blueprint as rrb
 
 from broker_free_sim.scenario import Scenario
+from viz.team import LABELS, PER_ROBOT_MAX  # noqa: F401 -- part of the layout's vocabulary
 
 COUNTERS = ("dropped", "overflow", "missed")  # anomalies, summed per link over the run
 PALETTE = np.array([[31, 119, 180], [255, 127, 14], [44, 160, 44], [214, 39, 40], [148, 103, 189],
                     [140, 86, 75], [227, 119, 194], [127, 127, 127], [188, 189, 34], [23, 190, 207]],
                    dtype=np.uint8)  # matplotlib's tab10, so the PNGs and the viewer agree
-PER_ROBOT_MAX = 10  # robots recorded one entity per robot; a larger team is recorded in batches
-LABELS = 12  # about this many robots labelled in a batched team's views
 
 
 def robot_colors(m: int) -> np.ndarray:

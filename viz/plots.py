@@ -28,10 +28,10 @@ import matplotlib.colors
 from matplotlib.figure import Figure
 
 from broker_free_sim import scenario as scenario_mod
+from viz.team import LABELS, PER_ROBOT_MAX  # the recording's threshold and labels: the PNGs follow them
 
 FIGSIZE = (12.0, 8.0)  # inches
 DPI = 100  # -> 1200 x 800 pixels
-LEGEND_ROBOTS = 12  # more robots than this: no legend entry each, a colour scale by index instead
 SNAPSHOT_EVERY = 5.0  # s between drawn formation polygons, as in the paper's Fig. 2
 MARKERS = ("s", "*", "^", "o", "D", "v", "P", "X")  # robot j: paper's squares, stars, triangles, then more
 COLORS = ("tab:blue", "tab:orange", "tab:green", "tab:red", "tab:purple",
@@ -128,7 +128,7 @@ def trajectories_figure(sc, cols) -> Figure:
         closed = np.arange(m + 1) % m
         for k in snap:
             ax.plot(xy[k, closed, 0], xy[k, closed, 1], "-", color="0.2", lw=0.8)
-        many = m > LEGEND_ROBOTS  # a legend of every robot would not fit: colours by index, a few labelled
+        many = m > PER_ROBOT_MAX  # a legend of every robot would not fit: colours by index, a few labelled
         palette = matplotlib.colormaps["turbo"]
         for j in range(m):
             c = palette(0.05 + 0.9 * j / max(m - 1, 1)) if many else COLORS[j % len(COLORS)]
@@ -140,7 +140,7 @@ def trajectories_figure(sc, cols) -> Figure:
                 for k in snap:
                     ax.add_patch(Circle(xy[k, j], sc.safety.radius, fc="none", ec=c, lw=0.6, alpha=0.7))
         if many:
-            every = math.ceil(m / LEGEND_ROBOTS)
+            every = math.ceil(m / LABELS)
             for j in range(0, m, every):
                 ax.annotate(str(j), xy[-1, j], xytext=(3, 3), textcoords="offset points", fontsize=8,
                             color=palette(0.05 + 0.9 * j / max(m - 1, 1)))
