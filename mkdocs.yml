@@ -32,10 +32,6 @@ nav:
       - Tests: tests.md
 
 validation:
-  nav:
-    # recording.md, scale.md and reliability.md are being written; until they land a nav
-    # entry to a missing page is reported, not a failure of --strict
-    not_found: info
   links:
     not_found: warn
     anchors: warn
