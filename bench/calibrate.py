@@ -15,7 +15,7 @@ What it measures, in one invocation:
                neighbour's particle, so the model has no link delay and a round that takes
                budget / generations (an injected delay d lengthens every round by d)
 
-  python bench/calibrate.py [SCENARIO] [--duration 5]
+  python3 -m bench.calibrate [SCENARIO] [--duration 5]
 
 Prints the figures and the flags; `calibrate()` returns them to bench/model_check.py.
 """
@@ -28,12 +28,11 @@ import sys
 import tempfile
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from bench import lockstep  # noqa: E402
-from bench.inprocess import measure as measure_inprocess  # noqa: E402
-from broker_free_sim import scenario as scenario_mod  # noqa: E402
-from runtime.launcher import run_distributed  # noqa: E402
+from bench import lockstep
+from bench.inprocess import measure as measure_inprocess
+from broker_free_sim import scenario as scenario_mod
+from runtime.launcher import run_distributed
 
 
 def real_run(sc) -> dict:

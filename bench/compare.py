@@ -8,8 +8,8 @@ interval (Welch: unequal variances, Welch-Satterthwaite degrees of freedom), Wel
 t-test p-value, and the seeds per cell that would make the difference significant at the
 5 % level if the spreads stayed as observed.
 
-  python bench/compare.py SWEEP_DIR --baseline drop=0 [--figures e_F closed_loop_cost]
-  python bench/sweep.py ... --baseline drop=0          (the same, at the end of the sweep)
+  python3 -m bench.compare SWEEP_DIR --baseline drop=0 [--figures e_F closed_loop_cost]
+  python3 -m bench.sweep ... --baseline drop=0          (the same, at the end of the sweep)
 
 Reads SWEEP_DIR/runs.csv; writes SWEEP_DIR/compare.csv and compare.md and prints the table.
 Exit status: 0 done, 2 bad folder, axis or value (named).

@@ -3,10 +3,10 @@
 conventional distributed MPC (dmpc, iterated best responses), the centralised baselines,
 at chosen link conditions; and CPSO's optimality and Nash gaps over time.
 
-  python bench/controllers.py
+  python3 -m bench.controllers
       the reference points: CPSO 100x100 and 30x30, central-pso, central-opt on the
       paper scenario and paper_tuned, 60 s, seeds 0-4, perfect links (~5 min on 2 cores)
-  python bench/controllers.py --scenarios paper_tuned swap corridor --variants cpso cpso-k10 dmpc central-opt \\
+  python3 -m bench.controllers --scenarios paper_tuned swap corridor --variants cpso cpso-k10 dmpc central-opt \\
       --drops 0 0.3 0.6 0.9 --delays 5 20 --duration 20
       the distributed controllers under loss and delay (a centralised one has no links:
       it runs at the perfect link only)
@@ -41,12 +41,11 @@ from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from bench.sweep import _pm, interval  # noqa: E402
-from broker_free_sim import scenario as scenario_mod  # noqa: E402
-from broker_free_sim.validation import ScenarioError  # noqa: E402
-from runtime import cli  # noqa: E402
+from bench.sweep import _pm, interval
+from broker_free_sim import scenario as scenario_mod
+from broker_free_sim.validation import ScenarioError
+from runtime import cli
 
 PROG = "controllers.py"
 VARIANTS = {  # name: (label, scenario overrides)

@@ -10,7 +10,7 @@ Targets (2-core machine, paper scenario, sync): distributed step <= 3.5x the in-
 step, real-time factor >= 3, step <= 1.25x generations x the lockstep round; ring of 24
 robots <= 180 ms per step.
 
-  python bench/distributed.py [--duration 10] [--rings 6 12 24] [--delays 0 1 5 10 20] [--no-recording-run]
+  python3 -m bench.distributed [--duration 10] [--rings 6 12 24] [--delays 0 1 5 10 20] [--no-recording-run]
 """
 
 from __future__ import annotations
@@ -22,12 +22,11 @@ import tempfile
 import time
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from bench import lockstep  # noqa: E402
-from bench.inprocess import measure as measure_inprocess  # noqa: E402
-from broker_free_sim import scenario  # noqa: E402
-from runtime.launcher import run_distributed  # noqa: E402
+from bench import lockstep
+from bench.inprocess import measure as measure_inprocess
+from broker_free_sim import scenario
+from runtime.launcher import run_distributed
 
 
 def distributed(sc, record: bool, insecure: bool = False) -> dict:

@@ -17,7 +17,7 @@ whether metrics.csv equals the clean run's (sync mode: it must, bit for bit), th
 rejections per key (from the roles' reject warnings) and in all (summary.json), what the
 insider sent per key, and the step time with and without the flood.
 
-  python bench/flood.py [--seconds 20] [--rate 10000] [--duration 30] [--connects 200]
+  python3 -m bench.flood [--seconds 20] [--rate 10000] [--duration 30] [--connects 200]
 
 Loopback only: every endpoint is 127.0.0.1; every process it starts is ended by PID.
 """
@@ -40,7 +40,6 @@ from pathlib import Path
 import numpy as np
 
 ROOT = Path(__file__).resolve().parent.parent
-sys.path.insert(0, str(ROOT))
 
 EXACT = ["--exchange-timeout", "30"]  # a stall on a loaded machine must not become a miss
 

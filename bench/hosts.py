@@ -4,9 +4,9 @@ namespace, joined to the others by veth pairs on a bridge (link-local 169.254.77
 route out), and each host's roles start from the script that `launch.py --plan-hosts`
 wrote for it, as on real machines. Needs root and iproute2 (ip, tc).
 
-  python3 bench/hosts.py cut        a real cut of one agent's link, beside the modelled --partition
-  python3 bench/hosts.py bandwidth  tbf rate caps on the agents' links, beside the --bandwidth model
-  python3 bench/hosts.py            both (about 3 min on 2 cores)
+  python3 -m bench.hosts cut        a real cut of one agent's link, beside the modelled --partition
+  python3 -m bench.hosts bandwidth  tbf rate caps on the agents' links, beside the --bandwidth model
+  python3 -m bench.hosts            both (about 3 min on 2 cores)
 
 Scale on one machine (start-up, memory, links against N) is bench/scale.py.
 
@@ -40,7 +40,6 @@ import threading
 import time
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 ROOT = Path(__file__).resolve().parent.parent
 PYTHON = sys.executable
@@ -358,7 +357,7 @@ def observer_argv(run: HostRun, host: str, seconds: float, out: Path) -> list[st
     endpoints = [p.listen for p in place(load(run.work / "hosts.toml", 3), complete) if p.role != "logger"]
     spec = json.dumps({"run_id": run.run_id, "args": run.args, "connect": endpoints, "out": str(out),
                        "credentials": str(run.work / "plan" / host / credentials_file("logger")), "seconds": seconds})
-    return run.lab.argv(host, PYTHON, str(Path(__file__).resolve()), "observe", spec)
+    return run.lab.argv(host, PYTHON, "-m", "bench.hosts", "observe", spec)  # from ROOT
 
 
 # ---------------------------------------------------------------- the benches

@@ -3,7 +3,7 @@
 particle evaluations per second. Target on a 2-core machine: <= 10 ms per control step
 (100 particles x 100 generations x 3 robots).
 
-  python bench/inprocess.py [--duration 60] [--particles 100] [--generations 100]
+  python3 -m bench.inprocess [--duration 60] [--particles 100] [--generations 100]
 """
 
 from __future__ import annotations
@@ -11,14 +11,12 @@ from __future__ import annotations
 import argparse
 import sys
 import time
-from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from broker_free_sim import scenario  # noqa: E402
-from runtime.inprocess import InProcessRun  # noqa: E402
+from broker_free_sim import scenario
+from runtime.inprocess import InProcessRun
 
 
 def measure(sc) -> dict:

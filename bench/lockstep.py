@@ -6,7 +6,7 @@ for its neighbours' message of the same round (one subscriber per neighbour key)
 as the agents do, through the same bus, codec and inbox code. Also measures the one-way
 latency (half the round trip) between two peers. Loopback only, bounded rounds.
 
-  python bench/lockstep.py [--peers 4] [--rounds 1000] [--graph complete|ring] [--insecure]
+  python3 -m bench.lockstep [--peers 4] [--rounds 1000] [--graph complete|ring] [--insecure]
 """
 
 from __future__ import annotations
@@ -15,11 +15,9 @@ import argparse
 import multiprocessing as mp
 import sys
 import time
-from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 
 def _peer(idx, n, neighbours, endpoints, rounds, run_id, results, pingpong, credentials):

@@ -8,7 +8,7 @@ injected link delays, over several seeds. Per cell: mean and 95 % interval over 
 of e_F, the closed-loop cost, the prediction error (means over each run's second half),
 the share of exchange rounds that missed a newer particle, and the generations per tick.
 
-  python bench/model_check.py [SCENARIO] [--duration 20] [--seeds 0 1 2 3 4] [--delays 0 5 20]
+  python3 -m bench.model_check [SCENARIO] [--duration 20] [--seeds 0 1 2 3 4] [--delays 0 5 20]
                               [--modes async realtime] [--out DIR]
 
 Writes OUT/model_check.md and model_check.csv (default runs/model_check-<timestamp>/) and
@@ -23,13 +23,12 @@ import sys
 import time
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from bench.calibrate import calibrate, model_overrides  # noqa: E402
-from bench.sweep import _pm, interval, run_point  # noqa: E402
-from broker_free_sim import scenario as scenario_mod  # noqa: E402
-from broker_free_sim.validation import ScenarioError  # noqa: E402
-from runtime import cli  # noqa: E402
+from bench.calibrate import calibrate, model_overrides
+from bench.sweep import _pm, interval, run_point
+from broker_free_sim import scenario as scenario_mod
+from broker_free_sim.validation import ScenarioError
+from runtime import cli
 
 COLUMNS = ("e_F", "closed_loop_cost", "prediction_error", "missed", "generations_run")
 

@@ -10,7 +10,7 @@ it prints per role RSS over time and its growth after the warm-up, ticks recorde
 (metrics.csv rows, the recording's ticks) against ticks run (summary.json), the fallback
 ticks against the ticks of the outages, and open files and threads per role.
 
-  python bench/soak.py [--minutes 10] [--kill-every 30] [--down 3] [--sample 5] [--out DIR]
+  python3 -m bench.soak [--minutes 10] [--kill-every 30] [--down 3] [--sample 5] [--out DIR]
 
 Loopback only (launch.py's own ports on 127.0.0.1); every process it started is killed by
 PID if it is still there at the end.
@@ -29,7 +29,6 @@ import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
-sys.path.insert(0, str(ROOT))
 
 
 def proc_sample(pid: int) -> dict | None:

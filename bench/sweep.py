@@ -4,10 +4,10 @@ seeds, in parallel, and report per grid cell the mean and a 95 % confidence inte
 over the seeds of the tracking error, the formation error, the closed-loop cost, the
 prediction error and the control-step time.
 
-  python bench/sweep.py                                         drops 0-0.9, paper_tuned, 5 seeds
-  python bench/sweep.py --grid drop=0,0.3,0.6,0.9 --grid delay=0,5 --mode async
-  python bench/sweep.py --grid exchange-every=1,2,5,10,25,100 --runtime distributed
-  python bench/sweep.py ring5_tuned --grid particles=20,50,100 --duration 30 --seeds 0 1 2 3 4 5 6 7
+  python3 -m bench.sweep                                         drops 0-0.9, paper_tuned, 5 seeds
+  python3 -m bench.sweep --grid drop=0,0.3,0.6,0.9 --grid delay=0,5 --mode async
+  python3 -m bench.sweep --grid exchange-every=1,2,5,10,25,100 --runtime distributed
+  python3 -m bench.sweep ring5_tuned --grid particles=20,50,100 --duration 30 --seeds 0 1 2 3 4 5 6 7
 
 A grid axis is any numeric or named scenario flag of launch.py, by its name: drop, delay,
 jitter, burst (P_ENTER:P_EXIT), exchange-every, particles, generations, ..., controller,
@@ -57,12 +57,11 @@ from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from bench.compare import mean_and_var  # noqa: E402
-from broker_free_sim import scenario as scenario_mod  # noqa: E402
-from broker_free_sim.validation import ScenarioError  # noqa: E402
-from runtime import cli  # noqa: E402
+from bench.compare import mean_and_var
+from broker_free_sim import scenario as scenario_mod
+from broker_free_sim.validation import ScenarioError
+from runtime import cli
 
 PROG = "sweep.py"
 RUNTIMES = ("inprocess", "distributed")
