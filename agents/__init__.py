@@ -1,3 +1,8 @@
 """Optimisers and the robot agent."""
 
-import broker_free_sim  # noqa: F401 -- sets numba's cache folder before any kernel here loads numba
+from pathlib import Path
+
+from broker_free_sim import kernel_cache
+
+# The controllers' kernels call the core's: numba's cache is keyed by both packages' sources.
+kernel_cache.use_for(Path(kernel_cache.__file__).parent, Path(__file__).parent)

@@ -42,6 +42,9 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.ipc as ipc
 
+import agents
+from broker_free_sim import kernel_cache
+
 FORMAT = "formation-mpc trace"
 VERSION = 1
 TRACE_DIR = "trace"
@@ -94,11 +97,7 @@ def code_digest() -> str:
     """The sources a replay depends on: the controllers (agents/) and the core (broker_free_sim/)."""
     global _CODE
     if _CODE is None:
-        root = Path(__file__).resolve().parent.parent
-        h = hashlib.sha256()
-        for path in sorted([*root.glob("broker_free_sim/*.py"), *root.glob("agents/*.py")]):
-            h.update(path.name.encode() + path.read_bytes())
-        _CODE = h.hexdigest()[:16]
+        _CODE = kernel_cache.source_digest(Path(kernel_cache.__file__).parent, Path(agents.__file__).parent)
     return _CODE
 
 
