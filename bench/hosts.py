@@ -104,7 +104,8 @@ def bench_cut(duration: float, after_s: float, cut_s: float, zenoh_runtime: str)
     """A real cut of agent 2's link against the modelled partition of the same ticks.
     zenoh_runtime: 'script' (what start.sh sets) or 'transport' (runtime/transport.py's)."""
     from runtime import hosts, transport  # noqa: PLC0415
-    threads = {"script": hosts.ZENOH_RUNTIME, "transport": transport.ZENOH_RUNTIME, "zenoh": "()"}[zenoh_runtime]
+    threads = {"script": hosts.ZENOH_RUNTIME_ACROSS_HOSTS, "transport": transport.ZENOH_RUNTIME,
+               "zenoh": "()"}[zenoh_runtime]
     args = ["--duration", f"{duration:g}", *SMALL]  # the default exchange timeout (0.5 s), as a user runs it
     placement = {**THREE_HOSTS, "a": ["plant", "logger"]}  # the logger's credentials serve the observer
     placement_run = {h: [r for r in roles if r != "logger"] for h, roles in placement.items()}

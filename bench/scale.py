@@ -77,22 +77,15 @@ def per_tick(s: dict) -> dict:
 
 
 def distributed(sc, topology: str = "graph", record: bool = True) -> dict:
-    """One launched run, its peers linked per `topology` (graph: runtime/topology.py, as the
-    launcher; mesh: every role connects to every role before it, the launcher before)."""
+    """One launched run, its peers linked per `topology` (graph: runtime/topology.py's connects, as the
+    launcher; mesh: its full_mesh, every role connects to every role before it, as the launcher did before)."""
     from runtime import topology as topology_mod  # noqa: PLC0415
-    from runtime.launcher import Launch, free_ports  # noqa: PLC0415
+    from runtime.launcher import Launch  # noqa: PLC0415
     from runtime.transport import configure_zenoh_runtime  # noqa: PLC0415
 
     class Linked(Launch):
-        def start(self):
-            roles = self.roles()
-            eps = dict(zip(roles, (f"{self.scheme}/127.0.0.1:{p}" for p in free_ports(len(roles)))))
-            plan = topology_mod.connects(self.scenario.neighbours, self.record is not None)
-            for i, role in enumerate(roles):
-                earlier = plan[role] if topology == "graph" else roles[:i]
-                self.spawn(role, eps[role], [eps[r] for r in earlier])
-            self.out_dir.mkdir(parents=True, exist_ok=True)
-            self.write_pids()
+        def connects(self):
+            return super().connects() if topology == "graph" else topology_mod.full_mesh(self.roles())
 
     configure_zenoh_runtime()
     with tempfile.TemporaryDirectory() as tmp:

@@ -44,6 +44,16 @@ class Flag:
             return value
         return [x * self.scale for x in value] if isinstance(value, list) else value * self.scale
 
+    def to_words(self, value) -> list[str]:
+        """The command-line words that parse back to a parsed flag value (numbers by repr: exact)."""
+        if self.const is not None:
+            return [f"--{self.name}"]
+        if self.repeat:
+            return [w for v in value for w in (f"--{self.name}", str(v))]
+        if self.nargs:
+            return [f"--{self.name}", *map(repr, value)]
+        return [f"--{self.name}", value if isinstance(value, str) else repr(value)]
+
 
 def file_path(text: str) -> str:
     """A file named on the command line, read from the folder the command runs in (or, where
@@ -174,9 +184,20 @@ def add_scenario_flags(parser: argparse.ArgumentParser, flags=FLAGS) -> None:
         groups[f.group].add_argument(f"--{f.name}", **kw)
 
 
+def given(args, flags=FLAGS) -> list[tuple[Flag, object]]:
+    """(flag, parsed value) of each scenario flag given on the command line, in the table's order."""
+    return [(f, getattr(args, f.dest)) for f in flags if getattr(args, f.dest, None) is not None]
+
+
 def overrides(args, flags=FLAGS) -> dict:
     """{dotted field: value} of the scenario flags given on the command line."""
-    return {f.field: f.to_field(getattr(args, f.dest)) for f in flags if getattr(args, f.dest, None) is not None}
+    return {f.field: f.to_field(value) for f, value in given(args, flags)}
+
+
+def words(args, flags=FLAGS) -> list[str]:
+    """The scenario flags given on the command line as words that parse to the same values
+    (and so to the same overrides): runtime/hosts.py repeats them on every host."""
+    return [w for f, value in given(args, flags) for w in f.to_words(value)]
 
 
 def flag_of(field: str) -> Flag | None:

@@ -35,14 +35,17 @@ import tomllib
 from dataclasses import dataclass
 from pathlib import Path
 
-from runtime import topology
-from runtime.cli import FLAGS
+from runtime import cli, topology
 from runtime.credentials import credentials_file
 from runtime.credentials import roles as roles_of_run
 from runtime.roles import parse_role
 
 DEFAULT_PORT = 7447
-ZENOH_RUNTIME = "(app: (worker_threads: 1), tx: (worker_threads: 1))"  # see start_script
+# The Zenoh threads start.sh sets (unless the user set ZENOH_RUNTIME): runtime/transport.py's
+# ZENOH_RUNTIME, one app and one tx worker, without its hand-over of the rx, net and acc tasks to
+# the app thread. Not the same string on purpose: across machines the hand-over stalled the plant
+# through a cut link (bench/hosts.py cut, --zenoh-runtime script against transport; module docstring).
+ZENOH_RUNTIME_ACROSS_HOSTS = "(app: (worker_threads: 1), tx: (worker_threads: 1))"
 NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]{0,62}")
 HOSTNAME = re.compile(r"[A-Za-z0-9]([A-Za-z0-9-]{0,61}[A-Za-z0-9])?(\.[A-Za-z0-9]([A-Za-z0-9-]{0,61}[A-Za-z0-9])?)*")
 
@@ -154,38 +157,19 @@ def place(hosts: list[Host], neighbours, scheme: str = "tls") -> list[Placement]
     """Every role with its endpoint; in the file's order each connects to the roles before
     it that it links to (runtime/topology.py, for the graph `neighbours`)."""
     logger = any("logger" in h.roles for h in hosts)
-    linked = topology.peers(neighbours, logger)
     listen = {role: endpoint(scheme, host.address, host.port + n)
               for host in hosts for n, role in enumerate(host.roles)}
-    placements, before = [], set()
-    for host in hosts:
-        for role in host.roles:
-            placements.append(Placement(role, host, listen[role],
-                                        tuple(listen[r] for r in linked[role] if r in before)))
-            before.add(role)
-    return placements
+    connects = topology.connects(neighbours, logger, order=listen)  # listen: the roles in the file's order
+    return [Placement(role, host, listen[role], tuple(listen[r] for r in connects[role]))
+            for host in hosts for role in host.roles]
 
 
 # ---------------------------------------------------------------- writing the plan
 
 
 def scenario_argv(scenario, args) -> list[str]:
-    """The scenario and its flags as given (parsed `args`), to repeat on every host."""
-    argv = [str(scenario)] if scenario is not None else []
-    for f in FLAGS:
-        value = getattr(args, f.dest, None)
-        if value is None:
-            continue
-        if f.const is not None:
-            argv.append(f"--{f.name}")
-        elif f.repeat:
-            for v in value:
-                argv += [f"--{f.name}", str(v)]
-        elif f.nargs:
-            argv += [f"--{f.name}", *map(repr, value)]
-        else:
-            argv += [f"--{f.name}", value if isinstance(value, str) else repr(value)]
-    return argv
+    """The scenario and its flags as given (parsed `args`: runtime/cli.py's words), to repeat on every host."""
+    return ([str(scenario)] if scenario is not None else []) + cli.words(args)
 
 
 def role_command(p: Placement, run_id: str, scenario_args: list[str], extra: list[str]) -> str:
@@ -211,7 +195,7 @@ def start_script(host: Host, placements: list[Placement], run_id: str, scenario_
         "# Zenoh's receive, network and accept tasks on their own threads (not handed over to one",
         "# app thread as runtime/transport.py does for many peers on one machine): with that",
         "# hand-over a cut link stalled the whole session until the link came back (bench/hosts.py).",
-        f'export ZENOH_RUNTIME="${{ZENOH_RUNTIME:-{ZENOH_RUNTIME}}}"',
+        f'export ZENOH_RUNTIME="${{ZENOH_RUNTIME:-{ZENOH_RUNTIME_ACROSS_HOSTS}}}"',
         f'OUT=${{OUT:-runs/{shlex.quote(run_id)}}}',
         'pids=""',
         "trap 'kill -TERM $pids 2>/dev/null; wait; exit 130' INT",

@@ -138,10 +138,14 @@ class Launch:
         roles = self.roles()
         endpoints = dict(zip(roles, (f"{self.scheme}/127.0.0.1:{p}" for p in free_ports(len(roles)))))
         trace.clear(self.out_dir)  # an earlier run's trace in a reused folder: gone before any role writes
-        for role, earlier in topology.connects(self.scenario.neighbours, self.record is not None).items():
+        for role, earlier in self.connects().items():
             self.spawn(role, endpoints[role], [endpoints[r] for r in earlier])
         self.out_dir.mkdir(parents=True, exist_ok=True)
         self.write_pids()
+
+    def connects(self) -> dict[str, list[str]]:
+        """The roles in the order they start, each with the roles it connects to (runtime/topology.py)."""
+        return topology.connects(self.scenario.neighbours, self.record is not None)
 
     def write_pids(self) -> None:
         pids = {"launcher": os.getpid(), "fork server": fork_server_pid(),

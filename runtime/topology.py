@@ -10,7 +10,8 @@ That is all a run needs. Gossip scouting is off (runtime/transport.py), so no pe
 to a peer it was told of: a run of N robots on a ring has 3N + 1 links (a plant and a
 logger), where a full mesh of its N + 2 roles has (N + 2)(N + 1)/2, 1,225 at N = 48.
 
-Each link is made once, by the role later in `roles()` (plant, agents in order, logger):
+Each link is made once, by the role later in the order the roles start (`connects`: on one
+machine `roles()`, plant, agents in order, logger; across machines the hosts file's order):
 it connects to the earlier end's endpoint, retrying until that end is up. A role that
 comes back (a restarted agent) connects to all the roles it links to, whatever their order.
 """
@@ -45,12 +46,24 @@ def peers(neighbours, logger: bool = True) -> dict[str, list[str]]:
     return {role: sorted(others, key=order.__getitem__) for role, others in linked.items()}
 
 
-def connects(neighbours, logger: bool = True) -> dict[str, list[str]]:
+def connects(neighbours, logger: bool = True, order=None) -> dict[str, list[str]]:
     """Every role and the roles it connects to: the ones it links to that come before it
-    in roles() order (each link made once, by its later end)."""
+    in `order` (each link made once, by its later end), in roles() order. `order`: the
+    order the roles start in, every role of the run once (default roles(); across hosts
+    the hosts file's, runtime/hosts.py)."""
     linked = peers(neighbours, logger)
-    order = {role: k for k, role in enumerate(linked)}
-    return {role: [r for r in others if order[r] < order[role]] for role, others in linked.items()}
+    order = list(linked) if order is None else list(order)
+    if sorted(order) != sorted(linked):
+        raise ValueError(f"connects: the order {order} is not the run's roles {list(linked)}")
+    rank = {role: k for k, role in enumerate(order)}
+    return {role: [r for r in linked[role] if rank[r] < rank[role]] for role in order}
+
+
+def full_mesh(roles) -> dict[str, list[str]]:
+    """Every role and the roles it connects to in a full mesh (every pair linked, whatever
+    the graph; the comparison of bench/scale.py): all the roles before it in `roles`."""
+    roles = list(roles)
+    return {role: roles[:k] for k, role in enumerate(roles)}
 
 
 def link_count(neighbours, logger: bool = True) -> int:

@@ -68,6 +68,16 @@ def test_every_flag_sets_a_field_the_scenario_knows(tmp_path):
         ((1, 2.0),), ((1, 3.0),), 2.0, 0.05, 0.002)
 
 
+def test_the_flags_given_as_words_parse_to_the_same_overrides():
+    """cli.words (what runtime/hosts.py repeats on every host) inverts the options: each kind of
+    flag (a number, a choice, a pair, a repeated one, a switch, one scaled to scenario units)."""
+    args = parse("--duration", "0.1", "--controller", "dmpc", "--burst", "0.05", "0.5", "--partition", "0|1@1-2",
+                 "--partition", "1|2@3-4", "--no-avoidance", "--delay", "20", "--seed", "3")
+    words = cli.words(args)
+    assert words[:2] == ["--duration", "0.1"] and cli.overrides(parse(*words)) == cli.overrides(args)
+    assert cli.words(parse()) == []
+
+
 def test_a_new_robot_count_drops_the_per_robot_lists():
     raw = {"robots": {"count": 3, "initial_poses": [[0, 0, 0]] * 3}, "formation": {"offsets": [[0, 0]] * 3},
            "graph": {"kind": "explicit", "edges": [[0, 1]]}}
