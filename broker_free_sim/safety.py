@@ -173,11 +173,12 @@ def pair_distances(points: np.ndarray) -> np.ndarray:
     return d
 
 
-def sensed(poses: np.ndarray, radius: float) -> list[np.ndarray]:
-    """Per robot, the ids of the others within `radius` of it (centre distance)."""
+def sensed(poses: np.ndarray, radius: float, distances=None) -> list[np.ndarray]:
+    """Per robot, the ids of the others within `radius` of it (centre distance; `distances`:
+    pair_distances(poses) where the caller has them)."""
     if radius <= 0:
         return [np.zeros(0, np.int64) for _ in range(len(poses))]
-    d = pair_distances(poses)
+    d = pair_distances(poses) if distances is None else distances
     return [np.flatnonzero(row <= radius) for row in d]
 
 
@@ -190,20 +191,21 @@ def constant_velocity(sensed_states: np.ndarray, horizon: int, dt: float) -> np.
     return np.ascontiguousarray(s[:, None, 0:2] + k[None, :, None] * heading[:, None, :])
 
 
-def sensed_states(poses: np.ndarray, speeds, safety: Safety) -> list[tuple[np.ndarray, np.ndarray]]:
+def sensed_states(poses: np.ndarray, speeds, safety: Safety, distances=None) -> list[tuple[np.ndarray, np.ndarray]]:
     """Per robot, what it senses: the ids of the robots within sense_radius and their
     (x, y, theta, v) (n, 4), v their speed over the last tick (the State's fields)."""
     poses = np.asarray(poses, float)
     v = np.zeros(len(poses)) if speeds is None else np.asarray(speeds, float)
-    return [(ids, np.column_stack([poses[ids], v[ids]]).reshape(-1, 4)) for ids in sensed(poses, safety.sense_radius)]
+    return [(ids, np.column_stack([poses[ids], v[ids]]).reshape(-1, 4))
+            for ids in sensed(poses, safety.sense_radius, distances)]
 
 
-def sensing_tracks(poses, speeds, neighbours, safety: Safety, horizon: int, dt: float):
+def sensing_tracks(poses, speeds, neighbours, safety: Safety, horizon: int, dt: float, distances=None):
     """The constant-velocity tracks (T, N, 2) of the robots each robot senses and shares no
     plan with (not a neighbour), and the robot that keeps clear of each, track_owner (T,)."""
     rows, owner = [], []
     if safety.separating and safety.sense_radius > 0:
-        for j, (ids, states) in enumerate(sensed_states(poses, speeds, safety)):
+        for j, (ids, states) in enumerate(sensed_states(poses, speeds, safety, distances)):
             for i, row in zip(ids.tolist(), states):
                 if i not in neighbours[j]:
                     rows.append(row)
@@ -226,15 +228,16 @@ class SafetyMeter:
         self.min_separation = math.inf
         self.min_clearance = math.inf
 
-    def measure(self, tick: int, t: float, poses) -> tuple[float, float]:
+    def measure(self, tick: int, t: float, poses, distances=None) -> tuple[float, float]:
         """(smallest centre distance over all pairs, smallest body-to-obstacle gap) at this
-        tick (NaN where there is no pair, no obstacle); notes collisions that begin now."""
+        tick (NaN where there is no pair, no obstacle); notes collisions that begin now.
+        `distances`: pair_distances(poses) where the caller has them."""
         s = self.safety
         p = np.asarray(poses, float)[:, :2]
         now = set()
         sep = clr = math.nan
         if self.robots > 1:
-            d = pair_distances(p)
+            d = pair_distances(p) if distances is None else distances
             sep = float(d.min())
             if s.radius > 0:
                 i, j = np.nonzero(np.triu(d < 2 * s.radius))
