@@ -268,14 +268,22 @@ class DistributedController:
 Step = Generator[Best, "Iterable[Best] | None", Control]
 
 
+def answered(best: Best) -> bool:
+    """Whether the neighbours' bests are handed back for this best: for every round's but
+    the step's last (`final`), which is published for the neighbours' next rounds, answered
+    with nothing, and then the step returns its Control. An exchange hands over (and takes
+    from its inbox) only for the bests answered."""
+    return not best.final
+
+
 def run_steps(steps: Mapping[int, Step], exchange: Callable[[dict[int, Best]], dict],
               when: Callable[[Best], int] | None = None) -> dict[int, Control]:
     """Drive control steps until each returns its Control, round by round in time order.
 
     Each round takes the pending bests of the earliest round time, when(best) (default: all
-    at once, lockstep); exchange({robot: best}) publishes them and returns, per robot, the
-    neighbours' bests it is sent back (ignored after a final best). Robots whose rounds
-    fall at the same time publish before any of them takes.
+    at once, lockstep); exchange({robot: best}) publishes them and returns, per robot whose
+    best is `answered`, the neighbours' bests it is sent back. Robots whose rounds fall at
+    the same time publish before any of them takes.
     """
     pending = {j: next(step) for j, step in steps.items()}
     controls: dict[int, Control] = {}
@@ -289,7 +297,7 @@ def run_steps(steps: Mapping[int, Step], exchange: Callable[[dict[int, Best]], d
         received = exchange(due)
         for j, best in list(due.items()):
             try:
-                pending[j] = steps[j].send(None if best.final else received[j])
+                pending[j] = steps[j].send(received[j] if answered(best) else None)
             except StopIteration as done:
                 controls[j] = done.value
                 del pending[j]

@@ -4,7 +4,8 @@ Both runtimes put every `Best` that comes off the transport through `Inbox.offer
 size on the wire and the time it was sent; there the link's model (`timing.Link` and the
 seeded `faults.FaultModel`) decides whether it is lost and when it arrives. At each of its
 exchange rounds the agent is handed `Inbox.take(stamp, now)`: every best that has arrived
-by `now`.
+by `now`. What the inbox knows of each neighbour's bests is one `Sender` record; the waits
+of the distributed runtime read it (`due`, `waiting_for`, `finals_pending`).
 
 Clocks. In `sync` mode a best's send time is its sender's round time and `now` the
 receiver's, both in simulated ns (`timing.Timing`), so both runtimes hand the agent the
@@ -22,13 +23,32 @@ bytes_received (those delivered).
 from __future__ import annotations
 
 import heapq
+from dataclasses import dataclass, field
 
 import numpy as np
 
-from broker_free_sim.messages import LINK_COUNTS, Best, Telemetry
+from broker_free_sim.messages import LINK_COUNTS, Best
 from broker_free_sim.timing import Link
 
-NONE = (-1, -1)  # the stamp of no message
+NEVER = (-1, -1)  # the stamp (tick, round) of no best, before every other; its tick, -1, is before every tick
+
+
+@dataclass(slots=True, eq=False)
+class Sender:
+    """What robot j's inbox knows of one neighbour's bests: stamps are (tick, round), and
+    NEVER (a tick of -1) means none."""
+
+    robot: int
+    arrived: list[Best] = field(default_factory=list)  # arrived by the link model, not handed to the agent yet
+    last_offered: tuple[int, int] = NEVER  # the last best off the transport; NEVER again once the neighbour is lost
+    newest_resolved: tuple[int, int] = NEVER  # the newest whose fate is known: arrived or lost (the realtime wait)
+    last_final_tick: int = -1  # the last tick whose final best came off the transport
+    newest_taken: tuple[int, int] = NEVER  # the newest handed to the agent
+    gave_up_tick: int = -1  # the tick in which a wait for it timed out: not waited for again in that tick
+
+    def resolve(self, stamp: tuple[int, int]) -> None:
+        if stamp > self.newest_resolved:
+            self.newest_resolved = stamp
 
 
 class Inbox:
@@ -39,17 +59,11 @@ class Inbox:
         self.neighbours = tuple(neighbours)
         self.index = {i: k for k, i in enumerate(self.neighbours)}
         self.timing, self.faults, self.staleness = timing, faults, staleness
-        n = len(self.neighbours)
         origin = 0 if timing.sync else None  # the links' clocks: the run's time 0, else their first message
         self.links = [Link(faults.config.link(i, robot), origin) for i in self.neighbours] if faults else None
+        self.senders = [Sender(i) for i in self.neighbours]  # indexed like neighbours
         self.arriving: list[tuple[int, int, int, Best]] = []  # heap of (arrival, order, k, message)
         self._order = 0
-        self.ready: list[list[Best]] = [[] for _ in range(n)]  # arrived, not taken yet
-        self.seen: list[tuple[int, int] | None] = [(0, -1)] * n  # newest stamp off the transport; None: unknown
-        self.settled = [NONE] * n  # newest stamp arrived or lost (the wall-clock waits)
-        self.finished = [-1] * n  # last tick whose final best came off the transport
-        self.used = [NONE] * n  # newest stamp handed to the agent
-        self.absent = [-1] * n  # the tick in which a wait for the neighbour timed out: not waited for again
         self.reset_counts()
 
     # -- in from the transport --------------------------------------------------------
@@ -58,10 +72,11 @@ class Inbox:
         k = self.index.get(msg.robot)
         if k is None:
             return
+        sender = self.senders[k]
         stamp = (msg.tick, msg.generation)
-        self.seen[k] = stamp
-        if msg.final and msg.tick > self.finished[k]:
-            self.finished[k] = msg.tick
+        sender.last_offered = stamp
+        if msg.final and msg.tick > sender.last_final_tick:
+            sender.last_final_tick = msg.tick
         self.bytes[k] += size
         arrival = sent_at
         if self.faults is not None:
@@ -72,11 +87,11 @@ class Inbox:
             end = link.transmit(sent_at, size)
             if end is None:
                 self.overflow[k] += 1
-                self._settle(k, stamp)
+                sender.resolve(stamp)
                 return
             if not verdict.delivered:
                 self.dropped[k] += 1
-                self._settle(k, stamp)  # nobody waits for a message its own link model lost
+                sender.resolve(stamp)  # nobody waits for a message its own link model lost
                 return
             arrival = end + round(verdict.delay_s * 1e9)
         self.received[k] += 1
@@ -84,18 +99,16 @@ class Inbox:
         self._order += 1
         heapq.heappush(self.arriving, (arrival, self._order, k, msg))
 
-    def arrive(self, now: int) -> int | None:
-        """Move what has arrived by `now` to the agent's side; the next arrival after, if any."""
+    def deliver(self, now: int) -> int | None:
+        """Move what has arrived by `now` to the agent's side; the time of the next arrival
+        after, if any."""
         arriving = self.arriving
         while arriving and arriving[0][0] <= now:
             _, _, k, msg = heapq.heappop(arriving)
-            self.ready[k].append(msg)
-            self._settle(k, (msg.tick, msg.generation))
+            sender = self.senders[k]
+            sender.arrived.append(msg)
+            sender.resolve((msg.tick, msg.generation))
         return arriving[0][0] if arriving else None
-
-    def _settle(self, k: int, stamp) -> None:
-        if stamp > self.settled[k]:
-            self.settled[k] = stamp
 
     # -- out to the agent -------------------------------------------------------------
     def take(self, stamp, now: int) -> list[Best]:
@@ -103,26 +116,25 @@ class Inbox:
         every best of its sender handed out before (one overtaken by a newer on the link,
         by jitter, is superseded: the agent keeps the newest anyway); counts a miss for each
         neighbour with nothing newer than it had."""
-        self.arrive(now)
+        self.deliver(now)
         out = []
-        for k, ready in enumerate(self.ready):
-            newest = self.used[k]
+        for k, sender in enumerate(self.senders):
+            newest = sender.newest_taken
             held = []  # too young for the recorded network's age on this link: later, perhaps
-            latest = None if self.staleness is None else self.staleness.latest_send(self.neighbours[k], self.robot,
-                                                                                  now)
-            for m in ready:
+            latest = None if self.staleness is None else self.staleness.latest_send(sender.robot, self.robot, now)
+            for m in sender.arrived:
                 if self.staleness is not None and (
                         latest is None or self.timing.round_time(m.robot, m.tick, m.generation) > latest):
                     held.append(m)
                 elif (m.tick, m.generation) > newest:
                     newest = (m.tick, m.generation)
                     out.append(m)
-            if newest == self.used[k]:
+            if newest == sender.newest_taken:
                 self.missed[k] += 1
             else:
-                self.used[k] = newest
-            if ready:
-                self.ready[k] = [m for m in held if (m.tick, m.generation) > newest]
+                sender.newest_taken = newest
+            if sender.arrived:
+                sender.arrived = [m for m in held if (m.tick, m.generation) > newest]
         return out
 
     # -- whom to wait for -------------------------------------------------------------
@@ -130,16 +142,17 @@ class Inbox:
         """Sync: the neighbours whose next best may have arrived by simulated time `now` but
         has not come off the transport yet (conservative: its round time plus its link's
         least delay, which also bounds every later one). Not waited for: a dead neighbour,
-        one whose wait already timed out in this tick. A neighbour lost since its last best
-        (a new agent, whose first best is of the current tick or later) is waited for as if
-        its next best were this tick's warm start."""
+        one whose wait already timed out in this tick. A neighbour not heard from (at the
+        start, or lost since its last best: a new agent, whose first best is of the current
+        tick or later) is waited for as if its next best were this tick's warm start."""
         out = []
         timing = self.timing
-        for k, i in enumerate(self.neighbours):
-            if self.absent[k] == tick or (alive is not None and not alive(i)):
+        for k, sender in enumerate(self.senders):
+            i = sender.robot
+            if sender.gave_up_tick == tick or (alive is not None and not alive(i)):
                 continue
-            seen = self.seen[k]
-            nxt = (tick, 0) if seen is None else timing.next_stamp(i, *seen)
+            last = sender.last_offered
+            nxt = (tick, 0) if last == NEVER else timing.next_stamp(i, *last)
             sent = timing.round_time(i, *nxt)
             earliest = sent if self.links is None else self.links[k].earliest_arrival(sent)
             if earliest <= now:
@@ -154,27 +167,27 @@ class Inbox:
         anytime agent that stopped early); one whose wait timed out in this tick.
         """
         tick, gen = stamp
-        return [i for k, i in enumerate(self.neighbours)
-                if self.settled[k] < stamp and self.finished[k] < tick and self.absent[k] != tick
-                and (gen == 0 or (self.seen[k] or NONE) >= (tick, 0)) and (alive is None or alive(i))]
+        return [s.robot for s in self.senders
+                if s.newest_resolved < stamp and s.last_final_tick < tick and s.gave_up_tick != tick
+                and (gen == 0 or s.last_offered >= (tick, 0)) and (alive is None or alive(s.robot))]
 
     def finals_pending(self, tick: int, running) -> list[int]:
         """The neighbours running ticks (running(i): a live agent past its start-up) whose
         final best of `tick` has not come off the transport; one whose wait already timed
         out in this tick is left out. With a link delay a neighbour may not have sent
         anything of the tick before this robot finished it."""
-        return [i for k, i in enumerate(self.neighbours)
-                if self.finished[k] < tick and self.absent[k] != tick and running(i)]
+        return [s.robot for s in self.senders
+                if s.last_final_tick < tick and s.gave_up_tick != tick and running(s.robot)]
 
     def timed_out(self, neighbour: int, tick: int) -> None:
         """A wait for this neighbour ran out: do not wait for it again in this tick."""
-        self.absent[self.index[neighbour]] = tick
+        self.senders[self.index[neighbour]].gave_up_tick = tick
 
     def lost(self, neighbour: int) -> None:
         """The neighbour's agent is gone: a new one would start its own sequence."""
         k = self.index.get(neighbour)
         if k is not None:
-            self.seen[k] = None
+            self.senders[k].last_offered = NEVER
 
     # -- counts -----------------------------------------------------------------------
     def take_counts(self) -> dict:
@@ -190,8 +203,3 @@ class Inbox:
         for name in LINK_COUNTS:
             setattr(self, name, [0] * len(self.neighbours))
 
-
-def telemetry(report: dict, inbox: Inbox, rejected: int = 0, **times) -> Telemetry:
-    """A tick's Telemetry: what the agent reports of its step (Agent.report), its inbox's
-    per-link counts, which this takes, and the transport's part of the time split."""
-    return Telemetry(**report, rejected=rejected, **times, **inbox.take_counts())

@@ -127,7 +127,14 @@ class State:
 
 @dataclass(frozen=True, slots=True)
 class Best:
-    """Agent j -> neighbours: the global best of generation l of tick k (l = 0: the warm start)."""
+    """Agent j -> neighbours: its plan after round l of tick k (l = 0: the warm start).
+
+    `generation` is the round: a PSO generation for CPSO, a best response for dmpc, a
+    gradient step for gradient. It keeps the paper's name because it is a key on the wire
+    (a field name in every encoded best: renaming it changes each message's size, which
+    the bandwidth model charges) and in the scenario (`network.generation_time`, the time
+    of one round).
+    """
 
     robot: int = spec(ROBOT)
     tick: int = spec(COUNT)
@@ -135,7 +142,7 @@ class Best:
     pose: np.ndarray = spec(Pose())  # robot j's pose at tick k, the plan's starting point
     plan: np.ndarray = spec(Plan())
     cost: float = spec(Real(nonneg=True, nan_at_start=True))
-    final: bool = spec(Bool(), default=False)  # the last generation of the tick: nobody waits for a reply
+    final: bool = spec(Bool(), default=False)  # the last round of the tick: answered with nothing
     seq: int = spec(COUNT, default=0)  # the sender's message number: the fault model's draws key on it
 
     TOPIC: ClassVar[str] = "best"

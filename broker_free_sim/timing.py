@@ -44,23 +44,23 @@ class Timing:
     def __init__(self, scenario):
         net, sw = scenario.network, scenario.swarm  # rounds: generations (CPSO), iterations (dmpc)
         self.dt, self.tick_ns = scenario.dt, to_ns(scenario.dt)
-        self.generation_ns = tuple(to_ns(t) for t in net.generation_times(scenario.robots))
+        self.round_ns = tuple(to_ns(t) for t in net.generation_times(scenario.robots))  # a round's time, per robot
         self.every = sw.exchange_every
         self.sync = net.mode == "sync"  # simulated time: the links' clocks start at the run's time 0
         if net.mode == "sync":
             budget_ns = to_ns(net.budget(scenario.dt))
-            self.rounds = tuple(min(scenario.rounds, budget_ns // t) for t in self.generation_ns)
+            self.rounds = tuple(min(scenario.rounds, budget_ns // t) for t in self.round_ns)
         else:
             self.rounds = (scenario.rounds,) * scenario.robots
 
     @property
     def lockstep(self) -> bool:
         """Every robot runs at one pace: their rounds fall at the same times."""
-        return len(set(self.generation_ns)) == 1 and len(set(self.rounds)) == 1
+        return len(set(self.round_ns)) == 1 and len(set(self.rounds)) == 1
 
     def round_time(self, robot: int, tick: int, generation: int) -> int:
         """ns: when robot's round (tick, generation) happens."""
-        return tick * self.tick_ns + generation * self.generation_ns[robot]
+        return tick * self.tick_ns + generation * self.round_ns[robot]
 
     def exchanges_at(self, robot: int, generation: int) -> bool:
         """Whether robot publishes a best after this generation."""

@@ -17,6 +17,7 @@ def _peer(idx, n, neighbours, endpoints, rounds, run_id, results, pingpong, cred
     from broker_free_sim.inbox import Inbox
     from broker_free_sim.messages import Best
     from broker_free_sim.timing import Timing
+    from runtime import liveliness
     from runtime.node import Message, Node
 
     # one tick of up to 50,000 generations of 1 ns each (a telemetry of more would not fit
@@ -27,8 +28,8 @@ def _peer(idx, n, neighbours, endpoints, rounds, run_id, results, pingpong, cred
         bus = node.bus
         for i in neighbours:
             bus.subscribe(f"best/{i}")
-        bus.watch_alive("alive/**")
-        bus.declare_alive(str(idx))
+        bus.watch_alive(liveliness.EVERY)
+        bus.declare_alive(liveliness.agent(idx))
         node.wait_for_peers({str(i) for i in range(n)}, 30.0)
         time.sleep(0.2)  # let every peer's subscriptions settle
         timing = Timing(sc)
@@ -46,7 +47,7 @@ def _peer(idx, n, neighbours, endpoints, rounds, run_id, results, pingpong, cred
             while awaited := inbox.due(0, now):
                 if time.monotonic() > deadline:
                     raise RuntimeError(f"peer {idx}: round {r} not complete within 30 s")
-                ev = node.receive(1.0, expect=f"best/{awaited[0]}")
+                ev = node.receive(1.0, block_on=f"best/{awaited[0]}")
                 if ev is not None:
                     take_in(ev)
             inbox.take((0, r), now)

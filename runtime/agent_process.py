@@ -20,11 +20,12 @@ import math
 import time
 from pathlib import Path
 
-from agents.controller import create, run_steps
+from agents.controller import answered, create, run_steps
 from broker_free_sim.faults import link_model
-from broker_free_sim.inbox import Inbox, telemetry
-from broker_free_sim.messages import Best, State
+from broker_free_sim.inbox import Inbox
+from broker_free_sim.messages import Best, State, Telemetry
 from broker_free_sim.timing import Timing
+from runtime import liveliness
 from runtime.memory import own_share_mb, peak_rss_mb
 from runtime.node import MAX_WAIT_S, Liveliness, Message, Node
 from runtime.link_trace import staleness_for
@@ -58,7 +59,7 @@ class Exchange:
         every message is counted in the telemetry of its own tick (as in-process). They
         were sent with the neighbours' controls: a round trip at most, bounded anyway."""
         proc, alive = self.proc, self.proc.node.alive
-        proc.wait(lambda: proc.inbox.finals_pending(tick, lambda i: f"{i}/ready" in alive), tick)
+        proc.wait(lambda: proc.inbox.finals_pending(tick, lambda i: liveliness.ready(liveliness.agent(i)) in alive), tick)
 
 
 class SyncExchange(Exchange):
@@ -139,11 +140,11 @@ class AgentProcess:
                 self.inbox.offer(msg, ev.size, self.mode_exchange.sent_at(msg))
             elif isinstance(msg, State) and (self.state is None or msg.tick > self.state.tick):
                 self.state = msg
-        elif isinstance(ev, Liveliness) and not ev.alive and ev.name.isdigit():
-            self.inbox.lost(int(ev.name))
+        elif isinstance(ev, Liveliness) and not ev.alive and (robot := liveliness.robot_of(ev.name)) is not None:
+            self.inbox.lost(robot)
 
     def live(self, i: int) -> bool:
-        return str(i) in self.node.alive
+        return liveliness.agent(i) in self.node.alive
 
     def wait(self, missing, tick: int, until: float = math.inf) -> None:
         """Take events while missing() names neighbours whose particles are still to come,
@@ -156,7 +157,7 @@ class AgentProcess:
         while True:
             wake = deadline
             if wall_clock:
-                arrival = self.inbox.arrive(time.monotonic_ns())
+                arrival = self.inbox.deliver(time.monotonic_ns())
                 if arrival is not None:
                     wake = min(wake, arrival * 1e-9)  # monotonic_ns and monotonic read one clock
             awaited = missing()
@@ -167,7 +168,7 @@ class AgentProcess:
                 for i in awaited:
                     self.inbox.timed_out(i, tick)
                 break
-            ev = self.node.receive(min(max(wake - now, 0.0), MAX_WAIT_S), expect=f"best/{awaited[0]}")
+            ev = self.node.receive(min(max(wake - now, 0.0), MAX_WAIT_S), block_on=f"best/{awaited[0]}")
             if ev is not None:
                 self.take_in(ev)
         self.wait_s += time.monotonic() - t0
@@ -177,7 +178,7 @@ class AgentProcess:
         """Publish this round's best; return the neighbours' bests the controller may use now."""
         best = bests[self.robot]
         self.node.publish(best)
-        taken = None if best.final else self.mode_exchange.take(best)
+        taken = self.mode_exchange.take(best) if answered(best) else None
         if self.trace is not None:
             self.trace.round_done(best, taken)
         return {self.robot: taken}
@@ -191,11 +192,11 @@ class AgentProcess:
         def newer():
             return self.state is not None and self.state.tick > after_tick
 
-        self.node.take_until(self.take_in, lambda: newer() or "plant" not in self.node.alive,
-                             expect=f"state/{self.robot}")
+        self.node.take_until(self.take_in, lambda: newer() or liveliness.PLANT not in self.node.alive,
+                             block_on=f"state/{self.robot}")
         if not newer() and after_tick < self.node.scenario.ticks - 1:
-            self.node.wait_for_return("plant", f"agent {self.robot}", after_tick, self.plant_timeout, self.take_in,
-                                      newer, expect=f"state/{self.robot}")
+            self.node.wait_for_return(liveliness.PLANT, f"agent {self.robot}", after_tick, self.plant_timeout, self.take_in,
+                                      newer, block_on=f"state/{self.robot}")
         return self.state if newer() else None
 
     # -- the agent's life -----------------------------------------------------------------
@@ -215,8 +216,9 @@ class AgentProcess:
             rejected, self.rejected_before = node.rejects.count - self.rejected_before, node.rejects.count
             share = own_share_mb() if tick == node.scenario.ticks - 1 else None  # once: it costs ~7 ms
             memory = {} if share is None else {"uss_mb": share["uss"], "pss_mb": share["pss"]}
-            node.publish(telemetry(self.agent.report(tick), self.inbox, rejected, wait_s=self.wait_s,
-                                   agent_step_s=step_s, peak_rss_mb=peak_rss_mb(), **memory, **node.take_spent()))
+            node.publish(Telemetry(**self.agent.report(tick), **self.inbox.take_counts(), rejected=rejected,
+                                   wait_s=self.wait_s, agent_step_s=step_s, peak_rss_mb=peak_rss_mb(), **memory,
+                                   **node.take_spent()))
 
 
 def run_agent(scenario, robot: int, run_id: str, listen, connect, ready_timeout: float, credentials=None,
@@ -229,10 +231,11 @@ def run_agent(scenario, robot: int, run_id: str, listen, connect, ready_timeout:
         bus.subscribe(f"state/{robot}")
         for i in proc.agent.neighbours:  # one subscriber per neighbour key, never a wildcard
             bus.subscribe(f"best/{i}")
-        bus.watch_alive("alive/**")
-        bus.declare_alive(str(robot))  # after the subscribers: whoever sees it can reach them
-        node.wait_for_peers({"plant"} | {str(i) for i in proc.agent.neighbours}, ready_timeout, proc.take_in)
-        bus.declare_alive(f"{robot}/ready")
+        bus.watch_alive(liveliness.EVERY)
+        bus.declare_alive(liveliness.agent(robot))  # after the subscribers: whoever sees it can reach them
+        node.wait_for_peers({liveliness.PLANT} | {liveliness.agent(i) for i in proc.agent.neighbours}, ready_timeout,
+                            proc.take_in)
+        bus.declare_alive(liveliness.ready(liveliness.agent(robot)))
         try:
             proc.run()
         finally:

@@ -30,6 +30,7 @@ import stat
 from dataclasses import dataclass
 from pathlib import Path
 
+from runtime import liveliness
 
 
 class CredentialsError(ValueError):
@@ -105,15 +106,15 @@ def credentials_file(role: str) -> str:
 
 def role_keys(role: str, neighbours) -> tuple[list[str], list[str], list[str]]:
     """(keys it may put, keys it may subscribe to, liveliness tokens it may declare), run-relative."""
-    if role == "plant":
+    if role == liveliness.PLANT:
         puts, subs, name = [f"state/{j}" for j in range(len(neighbours))] + ["record"], ["control/*", "telemetry/*"], role
-    elif role == "logger":
+    elif role == liveliness.LOGGER:
         puts, subs, name = [], ["state/*", "control/*", "telemetry/*", "record"], role
     else:
         j = int(role.split(":")[1])
         puts = [f"best/{j}", f"control/{j}", f"telemetry/{j}"]
-        subs, name = [f"state/{j}"] + [f"best/{i}" for i in neighbours[j]], str(j)
-    return puts, subs, [f"alive/{name}", f"alive/{name}/ready"]
+        subs, name = [f"state/{j}"] + [f"best/{i}" for i in neighbours[j]], liveliness.agent(j)
+    return puts, subs, [liveliness.key(name), liveliness.key(liveliness.ready(name))]
 
 
 def access_control(run_id: str, neighbours) -> dict:
@@ -141,7 +142,7 @@ def access_control(run_id: str, neighbours) -> dict:
         subjects.append({"id": f"role{n}", "cert_common_names": [role]})
         policies.append({"rules": mine + ["watch_in", "declare_out"], "subjects": [f"role{n}"]})
     rules.append({"id": "watch_in", "messages": ["declare_liveliness_subscriber"], "flows": ["ingress"],
-                  "permission": "allow", "key_exprs": [p + "alive/**"]})
+                  "permission": "allow", "key_exprs": [p + liveliness.EVERY]})
     rules.append({"id": "declare_out", "messages": ["declare_subscriber", "liveliness_token",
                                                     "declare_liveliness_subscriber"],
                   "flows": ["egress"], "permission": "allow", "key_exprs": [p + "**"]})

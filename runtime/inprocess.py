@@ -14,12 +14,13 @@ from pathlib import Path
 
 import numpy as np
 
-from agents.controller import create, implementation, run_steps
+from agents.controller import answered, create, implementation, run_steps
 from agents.gaps import gap_meter
 from broker_free_sim.bus import LocalBus
 from broker_free_sim.codec import wire_size
 from broker_free_sim.faults import FailureSchedule, link_model
-from broker_free_sim.inbox import Inbox, telemetry
+from broker_free_sim.inbox import Inbox
+from broker_free_sim.messages import Telemetry
 from broker_free_sim.plant import Plant
 from broker_free_sim.runlog import RunLog, TelemetryLog, safety_summary, summary, write_outputs
 from broker_free_sim.scenario import Scenario
@@ -118,7 +119,7 @@ class InProcessRun:
                 if self.active[r]:  # a killed agent's process hears nothing
                     self.inbox[r].offer(best, size, sent[j])
             self.bus.publish(best)
-        taken = {j: None if best.final else self.inbox[j].take((best.tick, best.generation), sent[j])
+        taken = {j: self.inbox[j].take((best.tick, best.generation), sent[j]) if answered(best) else None
                  for j, best in bests.items()}
         if self.trace_to is not None:
             for j, best in bests.items():
@@ -141,7 +142,7 @@ class InProcessRun:
                 if self.traces[j] is not None:
                     self.traces[j].tick_done()
                 bus.publish(control)
-                bus.publish(telemetry(self.agents[j].report(k), self.inbox[j]))
+                bus.publish(Telemetry(**self.agents[j].report(k), **self.inbox[j].take_counts()))
         record = plant.advance(self.controls)
         if self.plant_trace is not None:
             self.plant_trace.tick_done(record, self.controls, self.failures.events)

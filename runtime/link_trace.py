@@ -49,7 +49,7 @@ def staleness_for(scenario) -> RecordedStaleness | None:
     rounds_recorded = recorded.rounds
 
     def place(robot, tick, rnd):  # ns on the new run's schedule
-        per = timing.rounds[robot] * timing.generation_ns[robot] / rounds_recorded
+        per = timing.rounds[robot] * timing.round_ns[robot] / rounds_recorded
         return tick * timing.tick_ns + np.round(rnd * per).astype(np.int64)
 
     links = {}

@@ -12,6 +12,7 @@ import time
 from pathlib import Path
 
 from broker_free_sim.messages import TickRecord
+from runtime import liveliness
 from runtime.node import Liveliness, Message, Node
 from runtime.signals import term_with_parent
 from viz.recorder import Recorder
@@ -37,13 +38,13 @@ def run_logger(scenario, run_id: str, listen, connect, ready_timeout: float, rec
                 for name, tick in [(n, k) for n, k in lost.items() if msg.tick > k]:
                     recorder.warn(f"robot {name} lost at tick {tick}", tick)
                     del lost[name]
-        elif isinstance(ev, Liveliness) and running and ev.name.isdigit():
+        elif isinstance(ev, Liveliness) and running and liveliness.robot_of(ev.name) is not None:
             if ev.alive:
                 if ev.name in unheard:
                     unheard.discard(ev.name)
                 elif lost.pop(ev.name, None) is not None or recorder.last_tick > 0:  # back, or late: not a start-up join
                     recorder.info(f"robot {ev.name} joined at tick {recorder.last_tick}")
-            elif "plant" not in node.alive:  # gone with the plant's: the logger's own link, or the run's end
+            elif liveliness.PLANT not in node.alive:  # gone with the plant's: the logger's own link, or the run's end
                 unheard.add(ev.name)
             else:  # at the end of a run, or on Ctrl-C, every agent goes: no tick follows, no warning
                 lost[ev.name] = recorder.last_tick
@@ -52,13 +53,13 @@ def run_logger(scenario, run_id: str, listen, connect, ready_timeout: float, rec
         with Node(scenario, run_id, listen, connect, credentials) as node:
             for key in ("state/*", "control/*", "telemetry/*", "record"):
                 node.bus.subscribe(key)
-            node.bus.watch_alive("alive/**")
-            node.bus.declare_alive("logger")
-            node.wait_for_peers({"plant"}, ready_timeout, log)
-            node.bus.declare_alive("logger/ready")
+            node.bus.watch_alive(liveliness.EVERY)
+            node.bus.declare_alive(liveliness.LOGGER)
+            node.wait_for_peers({liveliness.PLANT}, ready_timeout, log)
+            node.bus.declare_alive(liveliness.ready(liveliness.LOGGER))
             running = True  # the joins before tick 0 are no events
             while True:
-                node.take_until(log, lambda: "plant" not in node.alive)
+                node.take_until(log, lambda: liveliness.PLANT not in node.alive)
                 node.take_until(log, deadline=time.monotonic() + 0.5)  # telemetry of the last tick may trail the plant
                 if recorder.last_tick >= scenario.ticks - 1:
                     break
@@ -66,7 +67,7 @@ def run_logger(scenario, run_id: str, listen, connect, ready_timeout: float, rec
                 lost.clear()
                 tick = recorder.last_tick
                 recorder.warn(f"the plant is gone after tick {tick}; waiting up to {ready_timeout:g} s for it", tick)
-                if not node.wait_for_return("plant", "logger", tick, ready_timeout, log):
+                if not node.wait_for_return(liveliness.PLANT, "logger", tick, ready_timeout, log):
                     recorder.info(f"the plant did not come back within {ready_timeout:g} s: the recording ends here")
                     break
                 recorder.info(f"the plant is back after tick {tick}")

@@ -3,8 +3,8 @@ decoded from untrusted bytes, and peers coming and going), and the wait for them
 
 A process opens its session with `with Node(...) as node:` so the session is closed on
 every path: a subscriber still declared at interpreter exit hangs the process forever.
-Each process reads its events in its own loop, `node.receive(timeout, expect)` or
-`node.take_until(handle, done, deadline, expect)`: nothing arrives behind its back.
+Each process reads its events in its own loop, `node.receive(timeout, block_on)` or
+`node.take_until(handle, done, deadline, block_on)`: nothing arrives behind its back.
 """
 
 from __future__ import annotations
@@ -18,6 +18,7 @@ from typing import Callable
 import zenoh
 
 from broker_free_sim import codec
+from runtime import liveliness
 from runtime.credentials import access_control
 from runtime.transport import ALIVE, ZenohBus, zenoh_config
 
@@ -80,14 +81,14 @@ class Node:
         self.bus.publish(msg.key(), codec.encode(msg))
         self.spent["publish_s"] += time.perf_counter() - t0
 
-    def receive(self, timeout: float, expect: str | None = None) -> Message | Liveliness | None:
+    def receive(self, timeout: float, block_on: str | None = None) -> Message | Liveliness | None:
         """The next inbound event, waiting up to `timeout` s (0: only one already queued);
-        None if none came (or the wait was woken). `expect`: the subscribed key the wait
+        None if none came (or the wait was woken). `block_on`: the subscribed key the wait
         blocks on, the one expected next. A malformed message is counted, logged
         (rate-limited) and skipped; a liveliness change is noted in `alive` first."""
         deadline = time.monotonic() + timeout
         while True:
-            ev = self.bus.get(max(0.0, deadline - time.monotonic()), expect)
+            ev = self.bus.get(max(0.0, deadline - time.monotonic()), block_on)
             if ev is None:
                 return None
             kind, key, payload = ev
@@ -101,7 +102,7 @@ class Node:
                 return Message(key, msg, len(payload))
 
     def take_until(self, handle: Callable, done: Callable[[], bool] | None = None, deadline: float = math.inf,
-                   expect: str | None = None) -> bool:
+                   block_on: str | None = None) -> bool:
         """Hand every inbound event to handle(event) until done() or the deadline
         (time.monotonic() s); whether done."""
         while True:
@@ -110,7 +111,7 @@ class Node:
             left = deadline - time.monotonic()
             if left <= 0:
                 return False
-            ev = self.receive(min(left, MAX_WAIT_S), expect)
+            ev = self.receive(min(left, MAX_WAIT_S), block_on)
             if ev is not None:
                 handle(ev)
 
@@ -125,14 +126,14 @@ class Node:
         return spent
 
     def wait_for_return(self, name: str, who: str, tick: int, timeout: float, handle: Callable,
-                        done: Callable[[], bool] | None = None, expect: str | None = None) -> bool:
+                        done: Callable[[], bool] | None = None, block_on: str | None = None) -> bool:
         """Peer `name` went before the run's last tick (`who` last heard of tick `tick`):
         most often a cut link (across machines the lease runs out on both sides), and the
         peer comes back with the link. Say so, then hand the events to handle(event) until
         done() (default: its token is back), at most `timeout` s; whether it came back."""
         log.warning("%s: the %s is gone after tick %d of %d; waiting up to %g s for it to come back",
                     who, name, tick, self.scenario.ticks, timeout)
-        return self.take_until(handle, done or (lambda: name in self.alive), time.monotonic() + timeout, expect)
+        return self.take_until(handle, done or (lambda: name in self.alive), time.monotonic() + timeout, block_on)
 
     def wait_for_peers(self, names, timeout: float, handle: Callable | None = None) -> None:
         """Block until every name in `names` has a liveliness token, or raise PeersMissing
@@ -145,13 +146,9 @@ class Node:
     def missing_peers(self, names: set[str], timeout: float, since: str) -> str:
         """What a wait for `names` that timed out saw: who is still missing, who came, the
         links open, the endpoints this peer connects to."""
-        def who(name: str) -> str:
-            role, _, ready = name.partition("/")
-            return (f"agent {role}" if role.isdigit() else role) + (" ready" if ready else "")
-
         def listing(found) -> str:
             found = sorted(found, key=lambda n: (not n[0].isdigit(), int(n.split("/")[0]) if n[0].isdigit() else 0, n))
-            return ", ".join(map(who, found[:12])) + (f" and {len(found) - 12} more" if len(found) > 12 else "")
+            return ", ".join(map(liveliness.describe, found[:12])) + (f" and {len(found) - 12} more" if len(found) > 12 else "")
 
         missing, seen = names - self.alive, names & self.alive
         links = len(list(self.session.info.peers_zid())) if self.session is not None else 0

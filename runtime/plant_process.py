@@ -16,6 +16,7 @@ from broker_free_sim.faults import FailureSchedule
 from broker_free_sim.messages import Control, Telemetry
 from broker_free_sim.plant import Plant
 from broker_free_sim.runlog import RunLog, TelemetryLog, percentiles_ms, safety_summary, summary, write_outputs
+from runtime import liveliness
 from runtime.cli import Progress
 from runtime.memory import own_share_mb, peak_rss_mb
 from runtime.node import Liveliness, Message, Node, log
@@ -53,14 +54,14 @@ class PlantProcess:
                     self.controls[msg.robot] = msg
             elif isinstance(msg, Telemetry):
                 self.telemetry.add(msg)
-        elif isinstance(ev, Liveliness) and self.running and ev.name.isdigit():
-            self.failures.note(int(ev.name), "joined" if ev.alive else "lost", self.plant.tick, self.plant.t)
+        elif isinstance(ev, Liveliness) and self.running and (robot := liveliness.robot_of(ev.name)) is not None:
+            self.failures.note(robot, "joined" if ev.alive else "lost", self.plant.tick, self.plant.t)
 
     def missing_controls(self, tick: int, robots) -> list[int]:
         """Of `robots` (those ready when the tick's state went out), the live ones whose
         control of `tick` has not come in."""
         alive = self.node.alive
-        return [j for j in robots if str(j) in alive
+        return [j for j in robots if liveliness.agent(j) in alive
                 and (self.controls.get(j) is None or self.controls[j].tick != tick)]
 
     def fail(self, what: str, robot: int) -> bool:
@@ -82,11 +83,11 @@ class PlantProcess:
         if self.realtime:  # tick k starts at t_start + k period
             node.take_until(self.take_in, deadline=self.t_start + k * self.period)
         t0 = time.monotonic()
-        waited = [j for j in range(self.scenario.robots) if f"{j}/ready" in node.alive]
+        waited = [j for j in range(self.scenario.robots) if liveliness.ready(liveliness.agent(j)) in node.alive]
         for s in plant.states():
             node.publish(s)
         deadline = t0 + (self.period if self.realtime else self.scenario.network.control_timeout)
-        node.take_until(self.take_in, lambda: not self.missing_controls(k, waited), deadline, expect="control/*")
+        node.take_until(self.take_in, lambda: not self.missing_controls(k, waited), deadline, block_on="control/*")
         if self.realtime:
             self.deadline_misses += len(self.missing_controls(k, waited))
         record = plant.advance(self.controls)
@@ -102,7 +103,7 @@ class PlantProcess:
         last = self.plant.tick - 1
         self.node.take_until(self.take_in, lambda: all(
             self.telemetry.ticks_seen.get(j, -1) >= last for j in range(self.scenario.robots)
-            if str(j) in self.node.alive), time.monotonic() + wait_s)
+            if liveliness.agent(j) in self.node.alive), time.monotonic() + wait_s)
 
     def summary(self, wall_s: float) -> dict:
         t = self.telemetry
@@ -130,9 +131,10 @@ def run_plant(scenario, run_id: str, listen, connect, out_dir: Path, ready_timeo
         bus = node.bus
         bus.subscribe("control/*")
         bus.subscribe("telemetry/*")
-        bus.watch_alive("alive/**")
-        bus.declare_alive("plant")
-        peers = {f"{j}/ready" for j in range(scenario.robots)} | ({"logger/ready"} if expect_logger else set())
+        bus.watch_alive(liveliness.EVERY)
+        bus.declare_alive(liveliness.PLANT)
+        peers = ({liveliness.ready(liveliness.agent(j)) for j in range(scenario.robots)}
+                 | ({liveliness.ready(liveliness.LOGGER)} if expect_logger else set()))
         progress = Progress(scenario.ticks, enabled=not quiet, label=f"{scenario.name} (distributed)")
         t0 = time.monotonic()
         try:

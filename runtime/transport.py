@@ -31,6 +31,7 @@ import time
 import zenoh
 
 from broker_free_sim.validation import LIMITS
+from runtime import liveliness
 
 ALIVE = "alive"  # an inbound event: ("alive", name, is_alive)
 MESSAGE = "msg"  # an inbound event: ("msg", relative key, payload bytes)
@@ -154,9 +155,9 @@ class ZenohBus:
         sub = self.session.declare_subscriber(self.prefix + key, zenoh.handlers.FifoChannel(CHANNEL_SIZE))
         self._channels.append((key, self.prefix + key.replace("*", "wake"), sub))  # a key the subscriber matches
 
-    def watch_alive(self, pattern: str = "alive/**") -> None:
+    def watch_alive(self, pattern: str = liveliness.EVERY) -> None:
         """Note ALIVE events as liveliness tokens under `pattern` come and go (history included)."""
-        cut, put_kind = len(self.prefix) + len("alive/"), zenoh.SampleKind.PUT
+        cut, put_kind = len(self.prefix) + len(liveliness.PREFIX), zenoh.SampleKind.PUT
 
         def changed(s):  # on Zenoh's thread: note it and wake the main thread, nothing more
             self._alive.append((str(s.key_expr)[cut:], s.kind == put_kind))
@@ -164,7 +165,7 @@ class ZenohBus:
         self._keep.append(self.session.liveliness().declare_subscriber(self.prefix + pattern, changed, history=True))
 
     def declare_alive(self, name: str) -> None:
-        self._keep.append(self.session.liveliness().declare_token(f"{self.prefix}alive/{name}"))
+        self._keep.append(self.session.liveliness().declare_token(self.prefix + liveliness.key(name)))
 
     def publish(self, key: str, payload: bytes) -> None:
         pub = self._publishers.get(key)
@@ -173,15 +174,15 @@ class ZenohBus:
                 self.prefix + key, congestion_control=zenoh.CongestionControl.BLOCK)
         pub.put(payload)
 
-    def get(self, timeout: float, prefer: str | None = None):
+    def get(self, timeout: float, block_on: str | None = None):
         """The next inbound event, or None after `timeout` s (0: only one already queued) or
-        a wake-up. A wait blocks on the channel of `prefer` (a subscribed key), else the first."""
+        a wake-up. A wait blocks on the channel of `block_on` (a subscribed key), else the first."""
         ev = self._take()
         if ev is not None or timeout <= 0 or not self._channels:
             return ev
-        if prefer is None and len(self._channels) > 1:
+        if block_on is None and len(self._channels) > 1:
             timeout = min(timeout, POLL_S)  # a sample may come on a channel other than the one blocked on
-        key, wake_key, sub = next((c for c in self._channels if c[0] == prefer), self._channels[0])
+        key, wake_key, sub = next((c for c in self._channels if c[0] == block_on), self._channels[0])
         self._blocked = wake_key
         try:
             ev = self._take()  # a change noted before _blocked was set woke nobody: look once more

@@ -65,14 +65,14 @@ def test_whom_a_wall_clock_round_waits_for():
     assert inbox.waiting_for((0, 0)) == [1, 2]
     inbox.offer(best(1, 0, 0, 1), 270, 10)
     assert inbox.waiting_for((0, 0)) == [1, 2]  # it has come off the transport, but arrives at 10 ns
-    inbox.arrive(10)
+    inbox.deliver(10)
     assert inbox.waiting_for((0, 0)) == [2]  # robot 1's has arrived
     assert inbox.waiting_for((0, 0), alive=lambda i: i != 2) == []  # robot 2 is dead
     inbox.offer(best(1, 0, 1, 2), 270, 20)
-    assert inbox.waiting_for((0, 1)) == [1] and inbox.arrive(20) is None
+    assert inbox.waiting_for((0, 1)) == [1] and inbox.deliver(20) is None
     assert inbox.waiting_for((0, 1)) == []  # robot 2 did not show up in tick 0: not waited for past generation 0
     inbox.offer(best(1, 0, 2, 3, final=True), 270, 30)
-    inbox.arrive(30)
+    inbox.deliver(30)
     assert inbox.waiting_for((0, 5)) == []  # robot 1's tick is over
     assert inbox.finals_pending(0, lambda i: True) == [2]
     inbox.timed_out(2, 0)
@@ -118,7 +118,7 @@ def test_a_wait_wakes_at_its_deadline_when_nothing_comes(two_buses):
     receiver, _ = two_buses
     receiver.subscribe("best/1")
     t0 = time.monotonic()
-    assert receiver.get(0.3, prefer="best/1") is None
+    assert receiver.get(0.3, block_on="best/1") is None
     waited = time.monotonic() - t0
     assert 0.3 <= waited < 5.0  # never before the deadline; bounded after it
 
@@ -131,7 +131,7 @@ def test_a_wait_wakes_when_a_peer_comes(two_buses):
     sender.declare_alive("1")
     ev = None
     while ev is None and time.monotonic() - t0 < 20:  # blocked on best/1, woken by the token
-        ev = receiver.get(20.0, prefer="best/1")
+        ev = receiver.get(20.0, block_on="best/1")
     assert ev == (ALIVE, "1", True) and time.monotonic() - t0 < 10.0
 
 
@@ -147,11 +147,11 @@ def test_a_wait_blocks_on_the_preferred_channel(two_buses):
         assert wait_for(lambda: pub.matching_status.matching, 10), "the subscriber never reached the publisher"
         threading.Timer(0.2, pub.put, args=(b"one",)).start()
         t0 = time.monotonic()
-        assert receiver.get(1.0, prefer="best/2") is None and time.monotonic() - t0 >= 1.0
+        assert receiver.get(1.0, block_on="best/2") is None and time.monotonic() - t0 >= 1.0
         assert receiver.get(0) == (MESSAGE, "best/1", b"one")  # it waited in best/1's channel
         threading.Timer(0.2, pub.put, args=(b"two",)).start()
         t0 = time.monotonic()
-        assert receiver.get(10.0, prefer="best/1") == (MESSAGE, "best/1", b"two")
+        assert receiver.get(10.0, block_on="best/1") == (MESSAGE, "best/1", b"two")
         assert time.monotonic() - t0 < 5.0
     finally:
         pub.undeclare()

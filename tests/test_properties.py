@@ -521,7 +521,7 @@ def test_the_inbox_hands_out_nothing_older_and_its_accounts_close(params, traffi
             take(x, t)
             if t % 3 == 0:
                 add_counts()
-    in_flight = [sum(1 for e in inbox.arriving if e[2] == k) + len(inbox.ready[k]) for k in (0, 1)]
+    in_flight = [sum(1 for e in inbox.arriving if e[2] == k) + len(inbox.senders[k].arrived) for k in (0, 1)]
     add_counts()
     for k, i in enumerate((1, 2)):
         sent, size = offered[i]
@@ -530,7 +530,7 @@ def test_the_inbox_hands_out_nothing_older_and_its_accounts_close(params, traffi
         assert counts["bytes"][k] == size and counts["bytes_received"][k] <= size  # bytes conserved
         assert handed[i] + in_flight[k] <= counts["received"][k]  # nothing handed twice, nothing made up
     take((99, 0), 2**62)  # everything arrives: what was delivered is handed out or superseded
-    assert not inbox.arriving and all(not r for r in inbox.ready)
+    assert not inbox.arriving and all(not s.arrived for s in inbox.senders)
     if params.drop == 0 and params.burst is None and params.queue is None and params.jitter == 0:
         assert handed == {i: offered[i][0] for i in (1, 2)}  # a perfect link in order: every best handed out
 
