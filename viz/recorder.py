@@ -63,6 +63,7 @@ SCALARS = rr.Scalars.descriptor_scalars()
 POSITIONS, STRIPS = rr.Points2D.descriptor_positions(), rr.LineStrips2D.descriptor_strips()
 ORIGINS, VECTORS = rr.Arrows2D.descriptor_origins(), rr.Arrows2D.descriptor_vectors()
 STRIP_TYPE = rr.components.LineStrip2DBatch(np.zeros((1, 1, 2))).as_arrow_array().type
+GREY = [[120, 120, 120]]  # the obstacles
 STATS = ("min", "median", "max")  # a batched team's series: three lines over the robots
 # A batched team's series (entity: what its lines are called, colour), the min and max lighter than the median.
 TEAM_SERIES = {"metrics/slot_error": ("slot error", (31, 119, 180)), "robots/log10_cost": ("cost", (31, 119, 180)),
@@ -111,6 +112,11 @@ def _positions(descriptor, xy: np.ndarray) -> rr.ComponentColumn:
 def _stat_column(values: np.ndarray) -> list[rr.ComponentColumn]:
     """A Scalars column of (F, 3) min, median and max: three series."""
     return [rr.ComponentColumn(SCALARS, rr.components.ScalarBatch(values.ravel()), lengths=np.full(len(values), 3))]
+
+
+def _circles(obstacles: np.ndarray) -> np.ndarray:
+    """(n,) bool: the obstacles that are circles (a segment of no length)."""
+    return np.all(obstacles[:, 0:2] == obstacles[:, 2:4], axis=1)
 
 
 def _stats(values: np.ndarray) -> np.ndarray:
@@ -192,8 +198,10 @@ class Recorder:
         # Rows kept until the next flush: scalar series by entity, (tick, value); the rest per source.
         self.scalar_rows: dict[str, list[tuple[int, float]]] = defaultdict(list)
         self.errors_after_1s = 0.0  # the largest e_T or e_F after the first second: the axis at close
-        self.world_rows: list[tuple] = []
+        self.world_rows: list[tuple] = []  # per tick: positions, headings, reference (the frame's obstacles), trails
         self.plan_rows: list[list[tuple]] = [[] for _ in range(m)]
+        self.measured_rows: list[list[tuple[int, np.ndarray]]] = [[] for _ in range(m)]  # (tick, told position)
+        self.told_rows: list[tuple[int, np.ndarray]] = []  # a batched team: (tick, (m, 2) told positions)
         self.generation_rows: list[list[tuple]] = [[] for _ in range(m)]
         self.indexes: dict[bytes, list[rr.TimeColumn]] = {}  # time columns by ticks, within one flush
         # A batched team (one entity per kind): its series' rows as (tick, min/median/max), its
@@ -284,8 +292,7 @@ class Recorder:
             if self.batched:  # drawn with the tick's record
                 self.told[s.robot] = s.pose[:2]
             else:
-                self._set_time(s.tick)
-                self.rec.log(f"world/measured/{s.robot}", rr.Points2D([s.pose[:2]]))
+                self.measured_rows[s.robot].append((s.tick, np.array(s.pose[:2], dtype=float)))
             self._set_pose_for_plans(s.robot, s.tick, s.pose)
         else:
             self._set_pose(s.robot, s.tick, s.pose)
@@ -408,7 +415,7 @@ class Recorder:
         if mt.t >= 1.0:
             self.errors_after_1s = max(self.errors_after_1s, mt.e_T, mt.e_F)
         if self.scenario.safety.measured:
-            self._on_safety(k, mt, ref)
+            self._on_safety(k, mt)
         d = self.scenario.plant
         if (d.input_delay or d.rate_limit is not None) and self.batched:
             for n, name in enumerate(("v", "omega")):
@@ -427,14 +434,13 @@ class Recorder:
             self.next_flush = k + 1 + self.flush_ticks
 
     def _on_team_record(self, k: int) -> None:
-        """A batched team at tick k: the newest plans (in the world the shown robots'); told poses
-        and the shown robots' swarm end points, logged at once."""
+        """A batched team at tick k: the newest plans (in the world the shown robots') and told
+        poses; the shown robots' swarm end points, logged at once."""
         none = np.zeros((0, 2))  # no plan yet: an empty strip keeps instance j robot j's
         self.plan_batch_rows.append((k, [p[1] if p else none for p in (self.plan_now[j] for j in self.shown)],
                                      [p[2] if p else none for p in self.plan_now]))
         if self.told_apart:
-            self._set_time(k)
-            self.rec.log("world/measured", rr.Points2D(self.told))
+            self.told_rows.append((k, self.told.copy()))
         if self.ends_fresh:
             self.ends_fresh = False
             have = [j for j in self.shown if self.ends_now[j] is not None]
@@ -445,8 +451,9 @@ class Recorder:
                 self.rec.log(f"{tree}/swarm", rr.Points2D(np.concatenate([self.ends_now[j][view] for j in have]),
                                                           colors=colors, radii=rr.Radius.ui_points(1.5)))
 
-    def _on_safety(self, k: int, mt: TickRecord, ref: np.ndarray) -> None:
-        """The safety series, each collision as a warning, the obstacles in the formation's frame."""
+    def _on_safety(self, k: int, mt: TickRecord) -> None:
+        """The safety series, each collision as a warning (the obstacles in the formation's frame
+        go with the tick's world row)."""
         rows = self.scalar_rows
         rows["metrics/safety_distance"].append((k, self.scenario.safety.min_separation))
         for name in ("min_separation", "min_clearance"):
@@ -454,23 +461,34 @@ class Recorder:
         for a, b, obstacle in np.asarray(mt.collisions).tolist():
             self.warn(f"collision at tick {k}: robots {a} and {b}" if b >= 0 else
                       f"collision at tick {k}: robot {a} and obstacle {obstacle}", tick=k)
-        obstacles = self.scenario.safety.obstacles
-        if len(obstacles):
-            self._set_time(k)
-            self._log_obstacles("frame/obstacles", obstacles, ref)
 
-    def _log_obstacles(self, path: str, obstacles: np.ndarray, origin, static: bool = False) -> None:
-        """Segments as strips of their radius (a thin line for a wall of radius 0), circles as
-        discs, all relative to `origin`."""
-        a, b, r = obstacles[:, 0:2] - origin, obstacles[:, 2:4] - origin, obstacles[:, 4]
-        circle = np.all(a == b, axis=1)
-        grey = [[120, 120, 120]]
+    def _log_obstacles(self, path: str, obstacles: np.ndarray, origin=None) -> None:
+        """Static: segments as strips of their radius (a thin line for a wall of radius 0), circles
+        as discs, grey; at their place relative to `origin`, or without one only their look (their
+        places then come by tick: _send_obstacles)."""
+        circle, r = _circles(obstacles), obstacles[:, 4]
+        if origin is not None:
+            a, b = obstacles[:, 0:2] - origin, obstacles[:, 2:4] - origin
         if circle.any():
-            self.rec.log(f"{path}/circles", rr.Points2D(a[circle], radii=r[circle], colors=grey), static=static)
+            look = {"radii": r[circle], "colors": GREY}
+            self.rec.log(f"{path}/circles", rr.Points2D.from_fields(**look) if origin is None
+                         else rr.Points2D(a[circle], **look), static=True)
         if (~circle).any():
-            radii = [x if x > 0 else rr.Radius.ui_points(2.0) for x in r[~circle]]
-            self.rec.log(f"{path}/segments", rr.LineStrips2D(np.stack([a[~circle], b[~circle]], axis=1),
-                                                             radii=radii, colors=grey), static=static)
+            look = {"radii": [x if x > 0 else rr.Radius.ui_points(2.0) for x in r[~circle]], "colors": GREY}
+            self.rec.log(f"{path}/segments", rr.LineStrips2D.from_fields(**look) if origin is None
+                         else rr.LineStrips2D(np.stack([a[~circle], b[~circle]], axis=1), **look), static=True)
+
+    def _send_obstacles(self, path: str, obstacles: np.ndarray, index, origins: np.ndarray) -> None:
+        """The obstacles relative to each row's origin (F, 2): circles' centres and segments' strips."""
+        circle = _circles(obstacles)
+        a = obstacles[None, :, 0:2] - origins[:, None, :]
+        b = obstacles[None, :, 2:4] - origins[:, None, :]
+        if circle.any():
+            self.rec.send_columns(f"{path}/circles", indexes=index, columns=[_positions(POSITIONS, a[:, circle])])
+        if (~circle).any():
+            segments = np.stack([a[:, ~circle], b[:, ~circle]], axis=2)  # (F, n, 2 ends, 2)
+            self.rec.send_columns(f"{path}/segments", indexes=index, columns=[
+                _strips(segments.reshape(-1, 2, 2), np.full(len(origins), segments.shape[1]))])
 
     # -- sending ------------------------------------------------------------------
     def _log_static(self) -> None:
@@ -497,7 +515,8 @@ class Recorder:
         rec.log("world/formation/desired", rr.LineStrips2D.from_fields(colors=[[160, 160, 160]],
                                                                        radii=rr.Radius.ui_points(1.0)), static=True)
         if len(sc.safety.obstacles):
-            self._log_obstacles("world/obstacles", sc.safety.obstacles, np.zeros(2), static=True)
+            self._log_obstacles("world/obstacles", sc.safety.obstacles, np.zeros(2))
+            self._log_obstacles("frame/obstacles", sc.safety.obstacles)  # placed by tick, about the reference
         body = sc.safety.radius  # robots drawn as bodies of their radius, else as dots
         for j in range(0 if self.batched else m):
             c = [colors[j]]
@@ -623,6 +642,12 @@ class Recorder:
             send("frame/polygon", indexes=index, columns=[_strips(rel[:, self.closing])])
             desired = (ref[:, None, :] + self.offsets)[:, self.closing]
             send("world/formation/desired", indexes=index, columns=[_strips(desired)])
+            if len(self.scenario.safety.obstacles):
+                self._send_obstacles("frame/obstacles", self.scenario.safety.obstacles, index, ref)
+        if self.told_rows:
+            told, self.told_rows = self.told_rows, []
+            send("world/measured", indexes=self._index([k for k, _ in told]),
+                 columns=[_positions(POSITIONS, np.stack([xy for _, xy in told]))])
         if self.plan_batch_rows:
             plans, self.plan_batch_rows = self.plan_batch_rows, []
             index = self._index([k for k, _, _ in plans])
@@ -636,6 +661,11 @@ class Recorder:
                 index = self._index(ticks)
                 send(f"world/plans/{j}", indexes=index, columns=[_strips(np.stack(states))])
                 send(f"frame/plans/{j}", indexes=index, columns=[_strips(np.stack(frame_states))])
+            if self.measured_rows[j]:
+                ticks, xy = zip(*self.measured_rows[j])
+                self.measured_rows[j] = []
+                send(f"world/measured/{j}", indexes=self._index(ticks),
+                     columns=[rr.ComponentColumn(POSITIONS, rr.components.Position2DBatch(np.stack(xy)))])
             if self.generation_rows[j]:
                 self._send_generations(j)
 
