@@ -26,6 +26,8 @@ from pathlib import Path
 
 import numpy as np
 
+from experiments.sweep import AXES, SweepError, format_value, mean_and_var, parse_value, read_runs
+
 PROG = "formation-mpc compare"
 DEFAULT_FIGURES = ("e_T", "e_F", "closed_loop_cost")
 MAX_SEEDS = 100_000  # beyond it a difference is reported as "not within reach"
@@ -53,14 +55,6 @@ class Difference:
     @property
     def significant(self) -> bool:
         return self.p < 0.05
-
-
-def mean_and_var(x: np.ndarray) -> tuple[float, float]:
-    """The mean and the sample variance (ddof 1) of x (at least 2 values); equal values have
-    none (the float sum would leave ~1e-15 of it, and a spread where there is none)."""
-    if np.all(x == x[0]):
-        return float(x[0]), 0.0
-    return float(x.mean()), float(x.var(ddof=1))
 
 
 def welch(a, b) -> Difference:
@@ -105,39 +99,29 @@ def seeds_needed(var_a: float, var_b: float, d: float) -> int | None:
     return hi
 
 
-# ---------------------------------------------------------------- a sweep's cells
-
-
-def read_runs(folder: Path) -> tuple[list[str], list[dict]]:
-    """The axes and the successful rows of a sweep's runs.csv."""
-    path = Path(folder) / "runs.csv"
-    if not path.is_file():
-        raise CompareError(f"{folder}: no runs.csv (is this the output folder of experiments/sweep.py?)")
-    with open(path, newline="") as f:
-        reader = csv.DictReader(f)
-        header = reader.fieldnames or []
-        rows = [r for r in reader if r.get("status") == "ok"]
-    if "seed" not in header:
-        raise CompareError(f"{path}: no seed column")
-    twice = sorted({h for h in header if header.count(h) > 1})
-    if twice:  # an axis named like a figure (older sweeps: generations): its cells cannot be told
-        raise CompareError(f"{path}: column(s) {', '.join(twice)} given twice")
-    return header[:header.index("seed")], rows
+# ---------------------------------------------------------------- a sweep's cells (runs.csv: experiments/sweep.py)
 
 
 def parse_baseline(texts, axes) -> dict[str, str]:
+    """{axis: value} of --baseline NAME=VALUE texts, each value parsed as --grid parses it and
+    spelled as the sweep writes it in runs.csv ('0' for '0.0')."""
     out = {}
     for text in texts:
         name, eq, value = text.partition("=")
         if not eq or name not in axes:
             raise CompareError(f"--baseline {text!r}: expected NAME=VALUE with NAME one of the sweep's axes "
                                f"({', '.join(axes) or 'none'})")
-        out[name] = value
+        flag = AXES.get(name)  # None: an axis no flag of today has (an older sweep's): its value as given
+        try:
+            out[name] = value if flag is None else format_value(parse_value(flag, value))
+        except ValueError:
+            raise CompareError(f"--baseline {text!r}: {name} takes {'P:Q pairs' if flag.nargs else flag.type.__name__}"
+                               " values") from None
     return out
 
 
 def compare(folder: Path, baseline: dict[str, str], figures=DEFAULT_FIGURES) -> list[dict]:
-    """Every cell against its baseline cell, per figure (rows for compare.csv)."""
+    """Every cell against its baseline cell (parse_baseline's values), per figure (rows for compare.csv)."""
     axes, rows = read_runs(folder)
     missing = [f for f in figures if rows and f not in rows[0]]
     if missing:
@@ -145,16 +129,13 @@ def compare(folder: Path, baseline: dict[str, str], figures=DEFAULT_FIGURES) -> 
     cells: dict[tuple, list[dict]] = {}
     for r in rows:
         cells.setdefault(tuple(r[a] for a in axes), []).append(r)
-    spelled = {}  # each baseline value as the sweep wrote it ('0' for '0.0')
     for name, value in baseline.items():
         values = sorted({k[axes.index(name)] for k in cells})
-        match = [v for v in values if _equal(value, v)]
-        if not match:
+        if value not in values:
             raise CompareError(f"--baseline {name}={value}: no such value of {name} in the sweep ({', '.join(values)})")
-        spelled[name] = match[0]
     out = []
     for key, runs in cells.items():
-        base_key = tuple(spelled.get(a, v) for a, v in zip(axes, key))
+        base_key = tuple(baseline.get(a, v) for a, v in zip(axes, key))
         if base_key == key or base_key not in cells:
             continue
         for fig in figures:
@@ -165,14 +146,6 @@ def compare(folder: Path, baseline: dict[str, str], figures=DEFAULT_FIGURES) -> 
             d = welch(a, b)
             out.append({"cell": dict(zip(axes, key)), "baseline": dict(zip(axes, base_key)), "figure": fig, "diff": d})
     return out
-
-
-def _equal(value: str, written: str) -> bool:
-    """A value as given equals one the sweep wrote ('0' and '0.0'; 'inf'; '0.05:0.5')."""
-    try:
-        return [float(x) for x in value.split(":")] == [float(x) for x in written.split(":")]
-    except ValueError:
-        return value == written
 
 
 def write(folder: Path, results: list[dict]) -> str:
@@ -210,7 +183,7 @@ def main(argv=None) -> int:
     try:
         axes, _ = read_runs(a.folder)
         print(write(a.folder, compare(a.folder, parse_baseline(a.baseline, axes), a.figures)))
-    except CompareError as e:
+    except (CompareError, SweepError) as e:
         print(f"{PROG}: error: {e}", file=sys.stderr)
         return 2
     return 0

@@ -70,7 +70,6 @@ import numpy as np
 
 
 from experiments import dispatch
-from experiments.compare import mean_and_var
 from broker_free_sim import scenario as scenario_mod
 from broker_free_sim.validation import ScenarioError
 from runtime import cli
@@ -110,6 +109,12 @@ def format_value(value) -> str:
     return ":".join(f"{v:g}" for v in value) if isinstance(value, tuple) else f"{value:g}"
 
 
+def parse_value(flag: cli.Flag, text: str):
+    """One value of an axis as --grid takes it and runs.csv writes it (format_value): '0.3',
+    'random', '0.05:0.5' for a pair; ValueError if it is none."""
+    return tuple(flag.type(x) for x in text.split(":")) if flag.nargs else flag.type(text)
+
+
 def parse_axis(text: str) -> Axis:
     """'drop=0,0.3' -> Axis; argparse turns a ValueError into exit status 2 naming --grid."""
     name, eq, values = text.partition("=")
@@ -117,8 +122,7 @@ def parse_axis(text: str) -> Axis:
     if not eq or flag is None:
         raise argparse.ArgumentTypeError(f"{text!r}: expected NAME=V1,V2,... with NAME one of {', '.join(AXES)}")
     try:
-        parsed = tuple(tuple(flag.type(x) for x in v.split(":")) if flag.nargs else flag.type(v)
-                       for v in values.split(","))
+        parsed = tuple(parse_value(flag, v) for v in values.split(","))
     except ValueError:
         raise argparse.ArgumentTypeError(f"{text!r}: {name} takes {'P:Q pairs' if flag.nargs else flag.type.__name__}"
                                          " values, comma-separated") from None
@@ -283,6 +287,14 @@ def _mean(values) -> float | None:
 # ---------------------------------------------------------------- statistics and outputs
 
 
+def mean_and_var(x: np.ndarray) -> tuple[float, float]:
+    """The mean and the sample variance (ddof 1) of x (at least 2 values); equal values have
+    none (the float sum would leave ~1e-15 of it, and a spread where there is none)."""
+    if np.all(x == x[0]):
+        return float(x[0]), 0.0
+    return float(x.mean()), float(x.var(ddof=1))
+
+
 def interval(values) -> tuple[float, float | None]:
     """Mean and the half-width of its 95 % confidence interval (Student's t; None for n < 2)."""
     from scipy.stats import t
@@ -323,6 +335,24 @@ def write_runs(path: Path, axes, points, rows) -> None:
                 r = rows[pt]
                 w.writerow([format_value(v) for v in pt.cell] + [pt.seed, r["status"]]
                            + [_cell(r.get(k)) for k in (*FIGURES, "wall_s", "attempts", "run_dir", "error")])
+
+
+def read_runs(folder: Path) -> tuple[list[str], list[dict]]:
+    """The axes (their names) and the successful rows of a sweep's runs.csv (write_runs), the
+    axis values as format_value wrote them; SweepError for a folder without a readable one."""
+    path = Path(folder) / "runs.csv"
+    if not path.is_file():
+        raise SweepError(f"{folder}: no runs.csv (is this the output folder of experiments/sweep.py?)")
+    with open(path, newline="") as f:
+        reader = csv.DictReader(f)
+        header = reader.fieldnames or []
+        rows = [r for r in reader if r.get("status") == "ok"]
+    if "seed" not in header:
+        raise SweepError(f"{path}: no seed column")
+    twice = sorted({h for h in header if header.count(h) > 1})
+    if twice:  # an axis named like a figure (older sweeps: generations): its cells cannot be told
+        raise SweepError(f"{path}: column(s) {', '.join(twice)} given twice")
+    return header[:header.index("seed")], rows
 
 
 def write_cells(path: Path, axes, cells) -> None:
@@ -542,8 +572,8 @@ def execute(args, axes, points, sources, about: str, jobs: int, client) -> int:
             label = ", ".join(a.label(v) for a, v in zip(axes, cell))
             print(f"{PROG}: warning: {label + ': ' if label else ''}{warning}", file=sys.stderr)
     if args.runtime == "inprocess":
-        from runtime.roles import warm_up
-        warm_up(sc)  # compile the numba kernels once, here; the workers load them from the cache
+        from runtime.roles import load_run_kernels
+        load_run_kernels(sc)  # compile the numba kernels once, here; the workers load them from the cache
     t0 = time.perf_counter()
     try:
         rows = sweep(args, axes, points, sources, out, jobs, client)
