@@ -20,7 +20,7 @@ from agents.solvers import default_starts, minimise_joint, shift_joint
 from broker_free_sim.controllers import CONTROLLERS as REGISTRY
 from broker_free_sim.messages import Control, Telemetry
 
-CONTROLLERS = tuple(name for name, r in REGISTRY.items() if not r.distributed)  # central-pso, central-opt
+CENTRAL_CONTROLLERS = tuple(name for name, r in REGISTRY.items() if not r.distributed)  # central-pso, central-opt
 
 
 @dataclass
@@ -75,8 +75,8 @@ class CentralController:
     """
 
     def __init__(self, scenario, kind: str):
-        if kind not in CONTROLLERS:
-            raise ValueError(f"controller {kind!r}: not one of {', '.join(CONTROLLERS)}")
+        if kind not in CENTRAL_CONTROLLERS:
+            raise ValueError(f"controller {kind!r}: not one of {', '.join(CENTRAL_CONTROLLERS)}")
         self.scenario, self.kind = scenario, kind
         self.rng = np.random.default_rng(np.random.SeedSequence(scenario.seed, spawn_key=(2**31 + 1,)))
         self.previous: np.ndarray | None = None

@@ -25,9 +25,10 @@ A distributed controller is one robot's MPC solver that talks to its graph neigh
 
 `DistributedController` does all of this but the rounds: a controller implements
 `begin` (set up the step), `round` (one round: improve the plan) and `plan_now` (the plan
-to send). CPSO (agents/cpso_agent.py) runs a PSO generation a round, dmpc
-(agents/dmpc.py) a damped best response, the README's example (agents/gradient.py) a
-projected gradient step. A new one is a file like those and a line in
+to send). CPSO (agents/cpso_agent.py) runs a PSO generation a round; dmpc
+(agents/dmpc.py) a damped best response and the README's example (agents/gradient.py) a
+projected gradient step, both on one plan (`SinglePlanController`: `begin` and
+`plan_now` done, only `round` left). A new one is a file like those and a line in
 broker_free_sim/controllers.py.
 """
 
@@ -41,10 +42,9 @@ import numpy as np
 
 from agents import cpso
 from broker_free_sim.controllers import CONTROLLERS
-from broker_free_sim.cost import coupling, keep_clear_of
 from broker_free_sim.messages import Best, Control, State
 from broker_free_sim.model import shift_plan
-from broker_free_sim.passing import ghost_params, with_ghosts
+from broker_free_sim.passing import ghost_params
 from broker_free_sim.scenario import Scenario
 from broker_free_sim.sensing import SensedTracks
 from broker_free_sim.timing import Timing
@@ -68,7 +68,7 @@ def create(scenario: Scenario, robot: int) -> "DistributedController":
     return implementation(scenario.controller)(scenario, robot)
 
 
-def warm_up(scenario: Scenario) -> None:
+def load_controller_kernels(scenario: Scenario) -> None:
     """Load (or compile) the kernels robot 0's controller runs, with a tiny swarm of the
     same types and no team: before an agent joins a run, so that its first control step
     does not compile for seconds and blow every exchange timeout. numba keeps what it
@@ -102,7 +102,7 @@ class DistributedController:
         self.plan = np.zeros(2 * (mpc.horizon - 1))  # standstill before the first step
         self.horizon_times = np.arange(mpc.horizon) * mpc.prediction_dt
         # keeping clear (broker_free_sim/safety.py): obstacles, weights, the robots sensed this tick
-        self.obstacles, self.keep = sc.safety.kernel_obstacles(), sc.safety.kernel_weights()
+        self.obstacles, self.keep_clear_weights = sc.safety.kernel_obstacles(), sc.safety.kernel_weights()
         self.sensed = np.zeros((0, mpc.horizon, 2))  # their constant-velocity tracks
         self.sensed_nb = np.zeros(0, np.int64)  # the neighbour index of each, -1 for none
         self.tracks = SensedTracks(sc.safety.sensed_track == "observed", sc.dt, mpc.horizon, mpc.prediction_dt)
@@ -178,23 +178,29 @@ class DistributedController:
         mpc = self.scenario.mpc
         return cpso.neighbour_states(self.nb_poses, self.nb_plans, self.nb_shifts, mpc.prediction_dt, mpc.horizon)
 
-    def context(self, ref: np.ndarray):
-        """What J_j is made of besides the own plan, from the plans held: the neighbours'
-        coupling terms (broker_free_sim/cost.py Coupling) and the positions (n, N, 2) to
-        keep clear of, their ghosts (broker_free_sim/passing.py) included."""
-        nb_states = self.neighbour_states()
-        others = keep_clear_of(nb_states, self.nb_shifts, self.sensed, self.sensed_nb, self.keep)
-        return (coupling(ref, self.P, self.Q, nb_states, self.nb_offsets, self.nb_shifts >= 0),
-                with_ghosts(others, self._pose, self.passing))
+    def cost_context_inputs(self) -> dict:
+        """agents/cpso.py cost_context's inputs, by name, for this step: its pose and
+        reference, the neighbours' plans held (the same arrays all the step: they are
+        updated in place), what the robot senses, the weights."""
+        return dict(pose=self._pose, ref=self._ref, nb_poses=self.nb_poses, nb_plans=self.nb_plans,
+                    nb_shifts=self.nb_shifts, nb_offsets=self.nb_offsets, sensed=self.sensed, sensed_nb=self.sensed_nb,
+                    keep_clear_weights=self.keep_clear_weights, passing=self.passing,
+                    dt=self.scenario.mpc.prediction_dt, P=self.P, Q=self.Q)
+
+    def cost_context(self):
+        """What J_j is made of besides the own plan, from the plans held now (cpso.cost_context):
+        (the neighbours' Coupling terms, the positions (n, N, 2) to keep clear of)."""
+        return cpso.cost_context(**self.cost_context_inputs())
 
     def robot_problem(self):
         """Robot j's own MPC problem (agents/solvers.py RobotProblem: J_j with its exact
         gradient) against the neighbours' plans held now, the rest of the step fixed."""
         from agents.solvers import RobotProblem  # noqa: PLC0415 -- only the controllers that solve load it
-        terms, others = self.context(self._ref)
+        coupling_terms, avoided = self.cost_context()
         b = self.bounds
-        return RobotProblem(self._pose, self._ref, self.offset, terms, others, self.obstacles, self.keep,
-                            self.scenario.mpc.prediction_dt, b.lo, b.hi)
+        return RobotProblem(pose=self._pose, ref=self._ref, offset=self.offset, coupling_terms=coupling_terms,
+                            avoided=avoided, obstacles=self.obstacles, keep_clear_weights=self.keep_clear_weights,
+                            dt=self.scenario.mpc.prediction_dt, lo=b.lo, hi=b.hi)
 
     def predictions(self) -> np.ndarray:
         """The neighbours' predicted positions (n, N, 2) the last round was made against;
@@ -263,6 +269,24 @@ class DistributedController:
         return {"robot": self.robot, "tick": tick, "best_cost": self.last_costs, "spread": self.last_spreads,
                 "compute_s": self.compute_s, "sent": self.sent, "iterations": len(self.last_costs),
                 "age": np.asarray(self.neighbour_ages(), np.int64), "endpoints": np.ascontiguousarray(endpoints)}
+
+
+class SinglePlanController(DistributedController):
+    """A distributed controller that improves one plan u round by round (dmpc, gradient):
+    each step starts from the warm start, each exchange sends u and its cost; a subclass
+    implements `round`, which updates u and cost."""
+
+    def __init__(self, scenario: Scenario, robot: int):
+        super().__init__(scenario, robot)
+        self.u = self.plan.copy()  # the plan being improved
+        self.cost = 0.0  # J_j of u, as the last round found it
+
+    def begin(self, tick, pose, ref, warm) -> None:
+        """Start the step from the warm start: the last plan shifted by one input."""
+        self.u = np.clip(warm, self.bounds.lo, self.bounds.hi)
+
+    def plan_now(self) -> tuple[np.ndarray, float]:
+        return self.u.copy(), self.cost
 
 
 Step = Generator[Best, "Iterable[Best] | None", Control]

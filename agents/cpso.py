@@ -13,14 +13,20 @@ evaluated (the step ends with the global best), so it is not made: G evaluations
 moves, move l with inertia w_l falling linearly from w_1 to w_G (0.9 to 0.4; the last move
 made is w_{G-1}), the r1, r2 of every generation drawn as Algorithm 1 draws them.
 
-Swarm arrays are dimension-major, (D, P): the loops run over contiguous particles. The
-compiled steps take each array by name (a NamedTuple argument would cost a few
-microseconds of unboxing per call here, 2 ms a control step).
+Swarm arrays are dimension-major, (D, P): the loops run over contiguous particles.
+
+`generation` takes some thirty inputs, many of them arrays of the same shape (P and Q,
+lo and hi): they are gathered by name, once a control step, in a `GenerationInputs`
+whose fields are the kernel's parameters, name for name and in order (checked when this
+module loads), and spread into the call. Passing the NamedTuple itself would cost 2 us of
+unboxing a call, 8 % of a generation.
 """
 
 from __future__ import annotations
 
+import inspect
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 from numba import njit
@@ -170,27 +176,85 @@ def neighbour_states(poses, plans, shifts, dt, n_states):
     return out
 
 
-@njit(cache=True, nogil=True)  # Zenoh's receive thread may run while a generation computes
-def generation(x, v, pbest, pbest_cost, best, pose, ref, offset, nb_poses, nb_plans, nb_shifts, nb_offsets,
-               sensed, sensed_nb, obstacles, keep, passing, dt, P, Q, w, c1, c2, lo, hi, vmax, r, do_move):
-    """One generation l: evaluate against the neighbours' bests of l-1, update bests, move.
+@njit(cache=True, inline="always")  # inlined into generation
+def cost_context(pose, ref, nb_poses, nb_plans, nb_shifts, nb_offsets, sensed, sensed_nb, keep_clear_weights, passing,
+                 dt, P, Q):
+    """What robot j's J_j is made of besides its own plan, from the neighbours' plans held:
+    (the neighbours' Coupling terms (broker_free_sim/cost.py), the positions (n, N, 2) it
+    keeps clear of). Those are the neighbours' predicted positions from their usable plans,
+    the robots it senses and holds no usable plan of, and the passing convention's ghosts.
 
-    The swarm (x, v, pbest, pbest_cost, best) as in SwarmState; the neighbours' poses,
-    plans, plan ages in prediction steps (shifts, -1: none usable) and slots; the robots
-    it senses (their constant-velocity tracks (n, N, 2), and which neighbour each is, -1
-    for none), the obstacles and keep-clear weights (safety.Safety.kernel_*), the passing
-    convention's ghosts (broker_free_sim/passing.py ghost_params; zeros: none); the cost's
-    dT, P and Q; the move's inertia w, c1, c2, bounds lo, hi, velocity limit vmax and
-    draws r (2, D, P). Returns the spread of the positions evaluated, the global best's
-    cost and its column.
+    The neighbours' poses (n, 3), plans (n, D), plan ages in prediction steps (nb_shifts,
+    -1: none usable) and slots (n, 2); the robots it senses (their constant-velocity tracks
+    (n_s, N, 2) and which neighbour each is, sensed_nb, -1 for none); the keep-clear
+    weights (safety.Safety.kernel_weights); the ghosts' parameters (broker_free_sim/passing.py
+    ghost_params; zeros: none); the cost's dT, P and Q.
     """
     nb_states = neighbour_states(nb_poses, nb_plans, nb_shifts, dt, ref.shape[0])
-    terms = coupling(ref, P, Q, nb_states, nb_offsets, nb_shifts >= 0)
-    others = with_ghosts(keep_clear_of(nb_states, nb_shifts, sensed, sensed_nb, keep), pose, passing)
+    coupling_terms = coupling(ref, P, Q, nb_states, nb_offsets, nb_shifts >= 0)
+    avoided = with_ghosts(keep_clear_of(nb_states, nb_shifts, sensed, sensed_nb, keep_clear_weights), pose, passing)
+    return coupling_terms, avoided
+
+
+class GenerationInputs(NamedTuple):
+    """`generation`'s inputs that stay the same objects through a control step (the swarm's
+    arrays and the neighbours' change in place), by name: its parameters after best, w and
+    do_move, in its order."""
+
+    x: np.ndarray  # the swarm (SwarmState), each (D, P) but the costs (P,)
+    v: np.ndarray
+    pbest: np.ndarray
+    pbest_cost: np.ndarray
+    pose: np.ndarray  # (3,) where the plans start
+    ref: np.ndarray  # (N, 3) the reference over the horizon
+    offset: np.ndarray  # (2,) the robot's slot
+    nb_poses: np.ndarray  # the neighbours and the robots sensed: cost_context's
+    nb_plans: np.ndarray
+    nb_shifts: np.ndarray
+    nb_offsets: np.ndarray
+    sensed: np.ndarray
+    sensed_nb: np.ndarray
+    obstacles: np.ndarray  # safety.Safety.kernel_obstacles()
+    keep_clear_weights: np.ndarray  # safety.Safety.kernel_weights()
+    passing: np.ndarray
+    dt: float  # the prediction step dT
+    P: np.ndarray  # (3,) the diagonals of P and Q (eq. 8)
+    Q: np.ndarray
+    c1: float  # eq. 3's weights of the personal and the global best
+    c2: float
+    lo: np.ndarray  # (D,) the bounds and the velocity limit (Bounds)
+    hi: np.ndarray
+    vmax: np.ndarray
+    r: np.ndarray  # (2, D, P) the draws r1, r2, drawn anew before each generation
+
+
+@njit(cache=True, nogil=True)  # Zenoh's receive thread may run while a generation computes
+def generation(best, w, do_move, x, v, pbest, pbest_cost, pose, ref, offset, nb_poses, nb_plans, nb_shifts, nb_offsets,
+               sensed, sensed_nb, obstacles, keep_clear_weights, passing, dt, P, Q, c1, c2, lo, hi, vmax, r):
+    """One generation l: evaluate against the neighbours' bests of l-1, update bests, move.
+
+    best: the swarm's global best's column; w: the move's inertia; do_move: whether to move
+    (not after the last generation); the rest: GenerationInputs. Returns the spread of the
+    positions evaluated, the global best's cost and its column.
+    """
+    coupling_terms, avoided = cost_context(pose=pose, ref=ref, nb_poses=nb_poses, nb_plans=nb_plans,
+                                           nb_shifts=nb_shifts, nb_offsets=nb_offsets, sensed=sensed,
+                                           sensed_nb=sensed_nb, keep_clear_weights=keep_clear_weights,
+                                           passing=passing, dt=dt, P=P, Q=Q)
     costs = np.empty(x.shape[1])
-    swarm_cost_into(pose, x, dt, ref, offset, terms, others, obstacles, keep, costs)
+    swarm_cost_into(pose=pose, plans=x, dt=dt, ref=ref, offset=offset, coupling_terms=coupling_terms, avoided=avoided,
+                    obstacles=obstacles, keep_clear_weights=keep_clear_weights, out=costs)
     spread = _spread(x)
     best = _update_bests(x, pbest, pbest_cost, costs, best)
     if do_move:
-        _move(x, v, pbest, best, w, c1, c2, lo, hi, vmax, r)
+        _move(x=x, v=v, pbest=pbest, best=best, w=w, c1=c1, c2=c2, lo=lo, hi=hi, vmax=vmax, r=r)
     return spread, pbest_cost[best], best
+
+
+def _parameters(kernel) -> tuple[str, ...]:
+    return tuple(inspect.signature(kernel.py_func).parameters)
+
+
+# A field out of the kernel's order would hand it one array as another (P as Q) without an error.
+if _parameters(generation) != ("best", "w", "do_move") + GenerationInputs._fields:
+    raise TypeError("GenerationInputs' fields are not generation's parameters after best, w, do_move, in order")

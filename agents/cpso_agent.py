@@ -33,20 +33,17 @@ class CPSOAgent(DistributedController):
             seeds = [warm] + self.neighbour_seeds(tick)
         self.swarm = cpso.initial_swarm(seeds, b.lo, b.hi, self.scenario.swarm.particles, self.rng)
         self._r = np.empty((2,) + self.swarm.x.shape)
-        # the kernel's arguments that stay the same objects through the step (the neighbours'
-        # arrays are updated in place), gathered once rather than looked up every generation
-        sw = self.scenario.swarm
-        self._context = (pose, ref, self.offset, self.nb_poses, self.nb_plans, self.nb_shifts, self.nb_offsets,
-                         self.sensed, self.sensed_nb, self.obstacles, self.keep, self.passing,
-                         self.scenario.mpc.prediction_dt, self.P, self.Q)
-        self._moves = (sw.c1, sw.c2, b.lo, b.hi, b.vmax, self._r)
+        s, sw = self.swarm, self.scenario.swarm
+        # the kernel's inputs that stay the same objects through the step, gathered once by name
+        self._inputs = cpso.GenerationInputs(x=s.x, v=s.v, pbest=s.pbest, pbest_cost=s.pbest_cost, offset=self.offset,
+                                             obstacles=self.obstacles, c1=sw.c1, c2=sw.c2, lo=b.lo, hi=b.hi,
+                                             vmax=b.vmax, r=self._r, **self.cost_context_inputs())
 
     def round(self, g: int, last: int) -> tuple[float, float]:
         """Generation g: evaluate, update the bests, move (not after the last)."""
         s = self.swarm
         self.rng.random(out=self._r)  # r1, r2 per particle and dimension (eq. 3)
-        spread, cost, s.best = cpso.generation(s.x, s.v, s.pbest, s.pbest_cost, s.best, *self._context,
-                                               self.inertia[g - 1], *self._moves, g < last)
+        spread, cost, s.best = cpso.generation(s.best, self.inertia[g - 1], g < last, *self._inputs)
         return cost, spread
 
     def plan_now(self) -> tuple[np.ndarray, float]:

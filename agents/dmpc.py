@@ -26,20 +26,15 @@ from __future__ import annotations
 
 import numpy as np
 
-from agents.controller import DistributedController
+from agents.controller import SinglePlanController
 from agents.problem import projected_gradient_norm
 from agents.solvers import solve_robot
 
 
-class DMPCAgent(DistributedController):
+class DMPCAgent(SinglePlanController):
     def __init__(self, scenario, robot: int):
         super().__init__(scenario, robot)
         self.relaxation = scenario.params["dmpc"]["relaxation"]
-        self.u = self.plan.copy()
-        self.cost = 0.0
-
-    def begin(self, tick, pose, ref, warm) -> None:
-        self.u = np.clip(warm, self.bounds.lo, self.bounds.hi)
 
     def round(self, r: int, last: int) -> tuple[float, float]:
         """A damped best response: returns J_j of the new plan and the step's length."""
@@ -49,9 +44,6 @@ class DMPCAgent(DistributedController):
         self.u = self.u + step
         self.cost = problem.cost(self.u)
         return self.cost, float(np.sqrt(np.mean(step ** 2)))
-
-    def plan_now(self) -> tuple[np.ndarray, float]:
-        return self.u.copy(), self.cost
 
     def report(self, tick: int) -> dict:
         out = super().report(tick)

@@ -14,18 +14,16 @@ from __future__ import annotations
 
 import numpy as np
 
-from agents.controller import DistributedController
+from agents.controller import SinglePlanController
 
 
-class GradientAgent(DistributedController):
+class GradientAgent(SinglePlanController):
+    """Starts each step from the warm start and sends its plan u after every step
+    (SinglePlanController's begin and plan_now)."""
+
     def __init__(self, scenario, robot: int):
         super().__init__(scenario, robot)
         self.step_size = scenario.params["gradient"]["step_size"]
-        self.u, self.cost = self.plan.copy(), 0.0
-
-    def begin(self, tick, pose, ref, warm) -> None:
-        """Start the step from the warm start: the last plan shifted by one input."""
-        self.u = np.clip(warm, self.bounds.lo, self.bounds.hi)
 
     def round(self, r: int, last: int) -> tuple[float, float]:
         """One projected gradient step against the neighbours' plans held now; returns the
@@ -34,6 +32,3 @@ class GradientAgent(DistributedController):
         moved = np.clip(self.u - self.step_size * grad, self.bounds.lo, self.bounds.hi)
         step, self.u = moved - self.u, moved
         return self.cost, float(np.sqrt(np.mean(step ** 2)))
-
-    def plan_now(self) -> tuple[np.ndarray, float]:
-        return self.u.copy(), self.cost

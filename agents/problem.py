@@ -30,7 +30,7 @@ from numba import njit
 
 from agents import cpso
 from broker_free_sim import cost
-from broker_free_sim.cost import hinge2, hinge2_grad, segment_offset
+from broker_free_sim.cost import CLEARANCE_WEIGHT, SEPARATION_REACH, SEPARATION_WEIGHT, clearance, separation
 from broker_free_sim.model import advance, wrap_angle
 from broker_free_sim.safety import Safety, sensing_tracks
 
@@ -61,7 +61,7 @@ class JointProblem:
     lo: np.ndarray = field(init=False, repr=False)  # (M*D,) lower bounds of the flat joint plan
     hi: np.ndarray = field(init=False, repr=False)
     obstacles: np.ndarray = field(init=False, repr=False)  # safety.kernel_obstacles()
-    keep: np.ndarray = field(init=False, repr=False)  # safety.kernel_weights()
+    keep_clear_weights: np.ndarray = field(init=False, repr=False)  # safety.kernel_weights()
     _terms: dict = field(init=False, repr=False)
 
     def __post_init__(self):
@@ -82,7 +82,7 @@ class JointProblem:
         object.__setattr__(self, "tracks", tracks)
         object.__setattr__(self, "track_owner", owner)
         object.__setattr__(self, "obstacles", self.safety.kernel_obstacles())
-        object.__setattr__(self, "keep", self.safety.kernel_weights())
+        object.__setattr__(self, "keep_clear_weights", self.safety.kernel_weights())
         directed = [(j, i) for j in range(m) for i in nbs[j]]
         undirected = sorted({(min(a, b), max(a, b)) for a, b in directed})
         ones = np.ones(m)
@@ -138,7 +138,7 @@ class JointProblem:
         own weights and pairs of S or Phi."""
         own_w, pairs = self.terms(potential)
         return (self.poses, self.dt, self.ref, self.offsets, own_w, pairs, self.P, self.Q, self.tracks,
-                self.track_owner, self.obstacles, self.keep)
+                self.track_owner, self.obstacles, self.keep_clear_weights)
 
 
 def _pairs(pairs) -> np.ndarray:
@@ -184,12 +184,15 @@ def _error_cost(err, own_w, pairs, wp, wq, out, grad):
 
 
 @njit(cache=True)
-def _keep_clear_cost(pos, own_w, pairs, tracks, track_owner, obstacles, keep, out, grad):
-    """out[p] += the keep-clear hinges of each joint plan p of pos (M, N, 2, P), the predicted
-    positions, over states k = 1..N-1: separation of every pair (both robots' plans) and of
-    each robot from its tracks, clearance of each robot from every obstacle; the own terms
-    weighted by own_w. With a grad of pos's shape, its gradient w.r.t. pos is added."""
-    reach, w_sep, w_clr = keep[0], keep[1], keep[2]
+def _keep_clear_cost(pos, own_w, pairs, tracks, track_owner, obstacles, keep_clear_weights, out, grad):
+    """out[p] += the keep-clear terms (broker_free_sim/cost.py separation, clearance) of each
+    joint plan p of pos (M, N, 2, P), the predicted positions, over states k = 1..N-1:
+    separation of every pair (both robots' plans) and of each robot from its tracks,
+    clearance of each robot from every obstacle; the own terms weighted by own_w. With a
+    grad of pos's shape, its gradient w.r.t. pos is added. A single robot's pass
+    (cost.keep_clear_into) would sum the same terms in another order: pairs first here."""
+    reach = keep_clear_weights[SEPARATION_REACH]
+    w_sep, w_clr = keep_clear_weights[SEPARATION_WEIGHT], keep_clear_weights[CLEARANCE_WEIGHT]
     if reach <= 0.0 and w_clr <= 0.0:  # no term keeps anything clear
         return
     m, n, _, n_p = pos.shape
@@ -200,9 +203,9 @@ def _keep_clear_cost(pos, own_w, pairs, tracks, track_owner, obstacles, keep, ou
             for k in range(1, n):
                 for p in range(n_p):
                     dx, dy = pos[a, k, 0, p] - pos[b, k, 0, p], pos[a, k, 1, p] - pos[b, k, 1, p]
-                    out[p] += w_sep * hinge2(dx, dy, reach)
+                    value, gx, gy = separation(dx, dy, reach, w_sep)
+                    out[p] += value
                     if with_grad:
-                        gx, gy = hinge2_grad(dx, dy, reach, w_sep)
                         grad[a, k, 0, p] += gx
                         grad[a, k, 1, p] += gy
                         grad[b, k, 0, p] -= gx
@@ -215,9 +218,9 @@ def _keep_clear_cost(pos, own_w, pairs, tracks, track_owner, obstacles, keep, ou
             for k in range(1, n):
                 for p in range(n_p):
                     dx, dy = pos[j, k, 0, p] - tracks[t, k, 0], pos[j, k, 1, p] - tracks[t, k, 1]
-                    out[p] += w * hinge2(dx, dy, reach)
+                    value, gx, gy = separation(dx, dy, reach, w)
+                    out[p] += value
                     if with_grad:
-                        gx, gy = hinge2_grad(dx, dy, reach, w)
                         grad[j, k, 0, p] += gx
                         grad[j, k, 1, p] += gy
     if w_clr > 0.0:
@@ -229,10 +232,9 @@ def _keep_clear_cost(pos, own_w, pairs, tracks, track_owner, obstacles, keep, ou
                 obstacle = obstacles[o]
                 for k in range(1, n):
                     for p in range(n_p):
-                        dx, dy = segment_offset(pos[j, k, 0, p], pos[j, k, 1, p], obstacle)
-                        out[p] += w * hinge2(dx, dy, obstacle[5])
+                        value, gx, gy = clearance(pos[j, k, 0, p], pos[j, k, 1, p], obstacle, w)
+                        out[p] += value
                         if with_grad:
-                            gx, gy = hinge2_grad(dx, dy, obstacle[5], w)
                             grad[j, k, 0, p] += gx
                             grad[j, k, 1, p] += gy
 
@@ -272,7 +274,8 @@ def _rollout_errors(poses, xs, dt, ref, offsets, err, pos, cs):
 
 
 @njit(cache=True)
-def _joint_costs(xs, poses, dt, ref, offsets, own_w, pairs, wp, wq, tracks, track_owner, obstacles, keep, out):
+def _joint_costs(xs, poses, dt, ref, offsets, own_w, pairs, wp, wq, tracks, track_owner, obstacles, keep_clear_weights,
+                 out):
     """The cost of every joint plan of xs (M*D, P) into out (P,): M single-robot rollouts each."""
     md, n_p = xs.shape
     m = poses.shape[0]
@@ -284,11 +287,12 @@ def _joint_costs(xs, poses, dt, ref, offsets, own_w, pairs, wp, wq, tracks, trac
     out[:] = 0.0
     none = np.zeros((0, 0, 0, 0))  # no gradient
     _error_cost(err, own_w, pairs, wp, wq, out, none)
-    _keep_clear_cost(pos, own_w, pairs, tracks, track_owner, obstacles, keep, out, none)
+    _keep_clear_cost(pos, own_w, pairs, tracks, track_owner, obstacles, keep_clear_weights, out, none)
 
 
 @njit(cache=True)
-def _cost_grad(plans, poses, dt, ref, offsets, own_w, pairs, wp, wq, tracks, track_owner, obstacles, keep, grad):
+def _cost_grad(plans, poses, dt, ref, offsets, own_w, pairs, wp, wq, tracks, track_owner, obstacles, keep_clear_weights,
+               grad):
     """Cost of the joint plan (M, D) and its exact gradient, into grad.
 
     Reverse mode through eq. 4: the adjoints of x and y are the sums of the later
@@ -306,7 +310,7 @@ def _cost_grad(plans, poses, dt, ref, offsets, own_w, pairs, wp, wq, tracks, tra
     g = np.zeros((m, n, 3, 1))
     gp = np.zeros((m, n, 2, 1))
     _error_cost(err, own_w, pairs, wp, wq, total, g)
-    _keep_clear_cost(pos, own_w, pairs, tracks, track_owner, obstacles, keep, total, gp)
+    _keep_clear_cost(pos, own_w, pairs, tracks, track_owner, obstacles, keep_clear_weights, total, gp)
     grad[:] = 0.0
     for j in range(m):
         lx = 0.0
@@ -338,8 +342,8 @@ def robot_costs(problem: JointProblem, plans) -> np.ndarray:
 def robot_costs_and_states(problem: JointProblem, plans) -> tuple[np.ndarray, np.ndarray]:
     """J_j (M,) and every robot's predicted states (M, N, 3)."""
     pr = problem
-    return cost.robot_costs(pr.poses, as_plans(pr, plans), pr.ref, pr.offsets, pr.neighbours, pr.P, pr.Q, pr.dt,
-                            pr.safety, pr.tracks, pr.track_owner)
+    return cost.costs_of_followed_plans(pr.poses, as_plans(pr, plans), pr.ref, pr.offsets, pr.neighbours, pr.P, pr.Q,
+                                        pr.dt, pr.safety, pr.tracks, pr.track_owner)
 
 
 def team_cost_and_grad(problem: JointProblem, x, potential: bool = False) -> tuple[float, np.ndarray]:

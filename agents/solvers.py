@@ -12,7 +12,7 @@ from typing import Sequence
 import numpy as np
 
 from agents.problem import JointProblem, _cost_grad, as_plans, projected_gradient_norm, team_cost_and_grad
-from broker_free_sim.cost import Coupling, coupling, plan_cost_grad
+from broker_free_sim.cost import Coupling, coupling, keep_clear_of, plan_cost_grad
 from broker_free_sim.model import rollout, shift_plan
 
 FTOL, GTOL = 1e-11, 1e-8  # L-BFGS-B's stops; 100x tighter moved a 2e-4 gap in its 5th digit only
@@ -98,10 +98,10 @@ class RobotProblem:
     pose: np.ndarray  # (3,)
     ref: np.ndarray  # (N, 3)
     offset: np.ndarray  # (2,) its slot
-    terms: Coupling  # the neighbours' part of eq. 8
-    others: np.ndarray  # (n, N, 2) positions to keep clear of
+    coupling_terms: Coupling  # the neighbours' part of eq. 8
+    avoided: np.ndarray  # (n, N, 2) positions to keep clear of
     obstacles: np.ndarray  # safety.Safety.kernel_obstacles()
-    keep: np.ndarray  # safety.Safety.kernel_weights()
+    keep_clear_weights: np.ndarray  # safety.Safety.kernel_weights()
     dt: float
     lo: np.ndarray  # (D,)
     hi: np.ndarray
@@ -113,17 +113,20 @@ class RobotProblem:
         plans = as_plans(pr, plans)
         nb = list(pr.neighbours[j])
         nb_states = np.array([rollout(pr.poses[i], plans[i], pr.dt) for i in nb]).reshape(len(nb), pr.horizon, 3)
-        terms = coupling(pr.ref, pr.P, pr.Q, nb_states, pr.offsets[nb].reshape(-1, 2), np.ones(len(nb), np.bool_))
-        others = np.concatenate([nb_states[:, :, :2], pr.tracks[pr.track_owner == j]]) if pr.keep[0] > 0 \
-            else np.zeros((0, pr.horizon, 2))
+        coupling_terms = coupling(pr.ref, pr.P, pr.Q, nb_states, pr.offsets[nb].reshape(-1, 2),
+                                  np.ones(len(nb), np.bool_))
+        own = pr.tracks[pr.track_owner == j]  # every neighbour's plan is the one it follows; j's own tracks
+        avoided = keep_clear_of(nb_states, np.zeros(len(nb), np.int64), own, np.full(len(own), -1, np.int64),
+                                pr.keep_clear_weights)
         d = pr.plan_size
-        return cls(pr.poses[j], pr.ref, pr.offsets[j], terms, np.ascontiguousarray(others), pr.obstacles, pr.keep,
-                   pr.dt, pr.lo[j * d:(j + 1) * d], pr.hi[j * d:(j + 1) * d])
+        return cls(pose=pr.poses[j], ref=pr.ref, offset=pr.offsets[j], coupling_terms=coupling_terms, avoided=avoided,
+                   obstacles=pr.obstacles, keep_clear_weights=pr.keep_clear_weights, dt=pr.dt,
+                   lo=pr.lo[j * d:(j + 1) * d], hi=pr.hi[j * d:(j + 1) * d])
 
     def cost_and_grad(self, u) -> tuple[float, np.ndarray]:
         grad = np.empty(len(u))
-        f = plan_cost_grad(self.pose, np.ascontiguousarray(u, float), self.dt, self.ref, self.offset, self.terms,
-                           self.others, self.obstacles, self.keep, grad)
+        f = plan_cost_grad(self.pose, np.ascontiguousarray(u, float), self.dt, self.ref, self.offset,
+                           self.coupling_terms, self.avoided, self.obstacles, self.keep_clear_weights, grad)
         return f, grad
 
     def cost(self, u) -> float:

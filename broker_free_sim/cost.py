@@ -9,7 +9,9 @@ B = 2 Q sum_i e_i, C = sum_i sum_k Q e_i^2: three multiply-adds per predicted st
 
 Avoidance (broker_free_sim/safety.py, zero without bodies and obstacles): squared hinges
 on the distance of each predicted position k = 1..N-1 from the other robots' predicted
-positions (`others`) and from the obstacles' segments, in the same pass.
+positions and from the obstacles' segments, in the same pass. Each term, its value and
+gradient, is written once (`separation`, `clearance`) and a robot's pass over them once
+(`keep_clear_into`); every kernel of J_j, S and Phi uses them.
 """
 
 from __future__ import annotations
@@ -58,8 +60,13 @@ def coupling(ref, weights_p, weights_q, nb_states, nb_offsets, nb_active):
     return Coupling(a, b, c)
 
 
+# The kernels' keep-clear weights (safety.Safety.kernel_weights, (3,)) by index: the reach of
+# the separation from other robots (0: no separation term), its weight, the weight of the
+# clearance from obstacles (0: no clearance term; each obstacle's row holds its reach).
+SEPARATION_REACH, SEPARATION_WEIGHT, CLEARANCE_WEIGHT = 0, 1, 2
+
 NO_OTHERS = np.zeros((0, 1, 2))
-NO_KEEP = np.zeros(3)  # safety.Safety.kernel_weights of a run without avoidance
+NO_KEEP_CLEAR = np.zeros(3)  # safety.Safety.kernel_weights of a run without avoidance
 
 
 @njit(cache=True, inline="always")
@@ -70,6 +77,17 @@ def hinge2(dx, dy, reach):
 
 
 @njit(cache=True, inline="always")
+def hinge2_grad(dx, dy, reach, w):
+    """d/d(dx, dy) of w max(0, reach - |(dx, dy)|)^2 (zero where the hinge is off or |.| = 0)."""
+    d = math.sqrt(dx * dx + dy * dy)
+    h = reach - d
+    if h <= 0.0 or d == 0.0:
+        return 0.0, 0.0
+    f = -2.0 * w * h / d
+    return f * dx, f * dy
+
+
+@njit(cache=True, inline="always")
 def segment_offset(px, py, obstacle):
     """(dx, dy) from an obstacle's segment (a kernel row: ax, ay, ex, ey, 1/|e|^2, reach) to a point."""
     dx, dy = px - obstacle[0], py - obstacle[1]
@@ -77,17 +95,71 @@ def segment_offset(px, py, obstacle):
     return dx - t * obstacle[2], dy - t * obstacle[3]
 
 
+@njit(cache=True, inline="always")
+def separation(dx, dy, reach, weight):
+    """The separation term weight max(0, reach - |(dx, dy)|)^2 of a robot at (dx, dy) from
+    another, and its gradient w.r.t. (dx, dy): (value, d/ddx, d/ddy)."""
+    gx, gy = hinge2_grad(dx, dy, reach, weight)
+    return weight * hinge2(dx, dy, reach), gx, gy
+
+
+@njit(cache=True, inline="always")
+def clearance(px, py, obstacle, weight):
+    """The clearance term of a robot at (px, py) from an obstacle (a kernel row, its reach
+    obstacle[5]) and its gradient w.r.t. (px, py): (value, d/dpx, d/dpy)."""
+    dx, dy = segment_offset(px, py, obstacle)
+    return separation(dx, dy, obstacle[5], weight)
+
+
+@njit(cache=True, inline="always")
+def keep_clear_into(k, x, y, others, obstacles, keep_clear_weights, out, gx, gy):
+    """Add the keep-clear terms of the positions (x[p], y[p]) at predicted state k into out[p]:
+    the separation from each robot of `others` (n, N, 2) at k, then the clearance from each
+    obstacle, each term skipped while its weights say so. With gx, gy of x's shape (not
+    empty), their gradient w.r.t. x[p], y[p] is added into gx[p], gy[p]. The loops over
+    positions are innermost so that they vectorise."""
+    reach = keep_clear_weights[SEPARATION_REACH]
+    w_sep, w_clr = keep_clear_weights[SEPARATION_WEIGHT], keep_clear_weights[CLEARANCE_WEIGHT]
+    n_others = others.shape[0] if reach > 0.0 else 0
+    n_obstacles = obstacles.shape[0] if w_clr > 0.0 else 0
+    n = x.shape[0]
+    with_grad = gx.size > 0
+    for o in range(n_others):
+        ox, oy = others[o, k, 0], others[o, k, 1]
+        if with_grad:
+            for p in range(n):
+                value, fx, fy = separation(x[p] - ox, y[p] - oy, reach, w_sep)
+                out[p] += value
+                gx[p] += fx
+                gy[p] += fy
+        else:
+            for p in range(n):
+                out[p] += separation(x[p] - ox, y[p] - oy, reach, w_sep)[0]
+    for q in range(n_obstacles):
+        obstacle = obstacles[q]
+        if with_grad:
+            for p in range(n):
+                value, fx, fy = clearance(x[p], y[p], obstacle, w_clr)
+                out[p] += value
+                gx[p] += fx
+                gy[p] += fy
+        else:
+            for p in range(n):
+                out[p] += clearance(x[p], y[p], obstacle, w_clr)[0]
+
+
 @njit(cache=True)
-def swarm_cost_into(pose, plans, dt, ref, offset, terms, others, obstacles, keep, out):
+def swarm_cost_into(pose, plans, dt, ref, offset, coupling_terms, avoided, obstacles, keep_clear_weights, out):
     """J_j of every plan in plans (D, P) into out (P,): rollout and cost in one pass.
 
-    terms: the Coupling of the neighbours; others (n, N, 2): the predicted positions of the robots to keep clear of; obstacles
-    (n, 6) and keep (3,): safety.Safety.kernel_obstacles() and kernel_weights(). The loops
-    over particles are innermost and branch-free so that they vectorise.
+    coupling_terms: the Coupling of the neighbours; avoided (n, N, 2): the predicted
+    positions of the robots to keep clear of; obstacles (n, 6) and keep_clear_weights (3,):
+    safety.Safety.kernel_obstacles() and kernel_weights(). The loops over particles are
+    innermost and branch-free so that they vectorise.
     """
     d, n_particles = plans.shape
     h = d // 2
-    a, b, c = terms.quadratic, terms.linear, terms.constant
+    a, b, c = coupling_terms.quadratic, coupling_terms.linear, coupling_terms.constant
     x = np.full(n_particles, pose[0])
     y = np.full(n_particles, pose[1])
     th = np.full(n_particles, pose[2])
@@ -100,9 +172,7 @@ def swarm_cost_into(pose, plans, dt, ref, offset, terms, others, obstacles, keep
     for p in range(n_particles):
         out[p] = j0
     ax, ay, at = a[0], a[1], a[2]  # locals: loads the vectoriser need not re-check for aliasing
-    reach, w_sep, w_clr = keep[0], keep[1], keep[2]
-    n_others = others.shape[0] if reach > 0.0 else 0
-    n_obstacles = obstacles.shape[0] if w_clr > 0.0 else 0
+    no_gradient = x[:0]  # an empty view (allocates nothing): keep_clear_into adds no gradient
     for k in range(h):
         rx, ry, rt = ref[k + 1, 0] + offset[0], ref[k + 1, 1] + offset[1], ref[k + 1, 2]
         bx, by, bt = b[k + 1, 0], b[k + 1, 1], b[k + 1, 2]
@@ -112,26 +182,17 @@ def swarm_cost_into(pose, plans, dt, ref, offset, terms, others, obstacles, keep
             x[p], y[p], th[p], cth[p], sth[p] = xp, yp, tp, cp, sp
             ex, ey, et = rx - xp, ry - yp, wrap_angle(rt - tp)
             out[p] += (ax * ex - bx) * ex + (ay * ey - by) * ey + (at * et - bt) * et
-        for o in range(n_others):
-            ox, oy = others[o, k + 1, 0], others[o, k + 1, 1]
-            for p in range(n_particles):
-                out[p] += w_sep * hinge2(x[p] - ox, y[p] - oy, reach)
-        for q in range(n_obstacles):
-            obstacle = obstacles[q]
-            for p in range(n_particles):
-                dx, dy = segment_offset(x[p], y[p], obstacle)
-                out[p] += w_clr * hinge2(dx, dy, obstacle[5])
+        keep_clear_into(k + 1, x, y, avoided, obstacles, keep_clear_weights, out, no_gradient, no_gradient)
 
 
 @njit(cache=True)
-def keep_clear_of(nb_states, nb_shifts, sensed, sensed_nb, keep):
+def keep_clear_of(nb_states, nb_shifts, sensed, sensed_nb, keep_clear_weights):
     """The predicted positions (n, N, 2) a robot keeps clear of: each neighbour's from its
     usable plan, and each sensed robot's constant-velocity track (n_s, N, 2) unless it is a
     neighbour with a usable plan (sensed_nb: its neighbour index, -1 for none). None (an
-    empty array) while the cost keeps robots apart in no way (keep[0], the separation's
-    reach, is 0)."""
+    empty array) while the cost keeps robots apart in no way (the separation's reach is 0)."""
     n_states = nb_states.shape[1]
-    if keep[0] <= 0.0:
+    if keep_clear_weights[SEPARATION_REACH] <= 0.0:
         return np.zeros((0, n_states, 2))
     count = 0
     for i in range(nb_shifts.shape[0]):
@@ -162,20 +223,20 @@ def swarm_cost(pose, plans, dt, ref, offset, weights_p, weights_q, nb_states, nb
                      np.asarray(nb_offsets, float).reshape(-1, 2), np.ones(len(nb_states), np.bool_))
     out = np.empty(plans_t.shape[1])
     others = NO_OTHERS if others is None else np.ascontiguousarray(others, float).reshape(-1, n_states, 2)
-    obstacles, keep = _kernel_safety(safety)
+    obstacles, keep_clear_weights = _kernel_safety(safety)
     swarm_cost_into(np.asarray(pose, float), plans_t, dt, ref, np.asarray(offset, float), terms, others,
-                    obstacles, keep, out)
+                    obstacles, keep_clear_weights, out)
     return out
 
 
 def _kernel_safety(safety) -> tuple[np.ndarray, np.ndarray]:
     if safety is None or not safety.active:  # the kernels skip every term; building the arrays costs 10 us
-        return np.zeros((0, 6)), NO_KEEP
+        return np.zeros((0, 6)), NO_KEEP_CLEAR
     return safety.kernel_obstacles(), safety.kernel_weights()
 
 
-def robot_costs(poses, plans, ref, offsets, neighbours, weights_p, weights_q, dt, safety=None, tracks=None,
-                track_owner=None) -> tuple[np.ndarray, np.ndarray]:
+def costs_of_followed_plans(poses, plans, ref, offsets, neighbours, weights_p, weights_q, dt, safety=None,
+                            tracks=None, track_owner=None) -> tuple[np.ndarray, np.ndarray]:
     """Each robot's J_j (M,) when every robot follows its plan (M, D) from its pose (M, 3),
     against its neighbours' actual plans; and the predicted states (M, N, 3) of all. With a
     safety.Safety, J_j keeps clear of its neighbours' predicted positions, of the tracks
@@ -188,19 +249,19 @@ def robot_costs(poses, plans, ref, offsets, neighbours, weights_p, weights_q, dt
     nb_index = np.array([i for nb in neighbours for i in nb], np.int64)
     states = np.empty((m, n_states, 3))
     costs = np.empty(m)
-    obstacles, keep = _kernel_safety(safety)
+    obstacles, keep_clear_weights = _kernel_safety(safety)
     if tracks is None or len(tracks) == 0:
         tracks, track_owner = np.zeros((0, n_states, 2)), np.zeros(0, np.int64)
-    _robot_costs(np.asarray(poses, float), np.ascontiguousarray(plans, float), dt, np.asarray(ref, float),
-                 np.array(offsets, float), nb_index, nb_ptr, np.asarray(weights_p, float),
-                 np.asarray(weights_q, float), np.ascontiguousarray(tracks, float),
-                 np.asarray(track_owner, np.int64), obstacles, keep, states, costs)
+    _costs_of_followed_plans(np.asarray(poses, float), np.ascontiguousarray(plans, float), dt, np.asarray(ref, float),
+                             np.array(offsets, float), nb_index, nb_ptr, np.asarray(weights_p, float),
+                             np.asarray(weights_q, float), np.ascontiguousarray(tracks, float),
+                             np.asarray(track_owner, np.int64), obstacles, keep_clear_weights, states, costs)
     return costs, states
 
 
 @njit(cache=True)
-def _robot_costs(poses, plans, dt, ref, offsets, nb_index, nb_ptr, weights_p, weights_q, tracks, track_owner,
-                 obstacles, keep, states, costs):
+def _costs_of_followed_plans(poses, plans, dt, ref, offsets, nb_index, nb_ptr, weights_p, weights_q, tracks,
+                             track_owner, obstacles, keep_clear_weights, states, costs):
     m, d = plans.shape
     n_states = d // 2 + 1
     buf = np.empty((n_states, 3, 1))
@@ -210,24 +271,24 @@ def _robot_costs(poses, plans, dt, ref, offsets, nb_index, nb_ptr, weights_p, we
     out = np.empty(1)
     for j in range(m):
         nb = nb_index[nb_ptr[j]:nb_ptr[j + 1]]
-        terms = coupling(ref, weights_p, weights_q, states[nb], offsets[nb], np.ones(len(nb), np.bool_))
+        coupling_terms = coupling(ref, weights_p, weights_q, states[nb], offsets[nb], np.ones(len(nb), np.bool_))
         own = np.flatnonzero(track_owner == j)  # every neighbour's plan is the one it follows; its own tracks
-        others = keep_clear_of(states[nb], np.zeros(len(nb), np.int64), tracks[own], np.full(len(own), -1, np.int64),
-                               keep)
-        swarm_cost_into(poses[j], plans[j].copy().reshape(d, 1), dt, ref, offsets[j], terms, others, obstacles,
-                        keep, out)
+        avoided = keep_clear_of(states[nb], np.zeros(len(nb), np.int64), tracks[own], np.full(len(own), -1, np.int64),
+                                keep_clear_weights)
+        swarm_cost_into(poses[j], plans[j].copy().reshape(d, 1), dt, ref, offsets[j], coupling_terms, avoided,
+                        obstacles, keep_clear_weights, out)
         costs[j] = out[0]
 
 
 @njit(cache=True)
-def plan_cost_grad(pose, plan, dt, ref, offset, terms, others, obstacles, keep, grad):
+def plan_cost_grad(pose, plan, dt, ref, offset, coupling_terms, avoided, obstacles, keep_clear_weights, grad):
     """J_j of one plan (D,) and its exact gradient into grad (D,): the cost swarm_cost_into
     gives (eq. 8 through the neighbours' Coupling terms, the keep-clear hinges), by reverse
     mode through eq. 4. What a robot's gradient solver (a best response) minimises."""
     d = plan.shape[0]
     h = d // 2
     n = h + 1
-    a, b, c = terms.quadratic, terms.linear, terms.constant
+    a, b, c = coupling_terms.quadratic, coupling_terms.linear, coupling_terms.constant
     xs, ys, ths = np.empty(n), np.empty(n), np.empty(n)
     cs, ss = np.empty(n), np.empty(n)
     x, y, th = pose[0], pose[1], pose[2]
@@ -246,22 +307,12 @@ def plan_cost_grad(pose, plan, dt, ref, offset, terms, others, obstacles, keep, 
         gx[k] -= 2.0 * a[0] * ex - b[k, 0]  # de/dx = -1
         gy[k] -= 2.0 * a[1] * ey - b[k, 1]
         gt[k] -= 2.0 * a[2] * et - b[k, 2]
-    reach, w_sep, w_clr = keep[0], keep[1], keep[2]
-    n_others = others.shape[0] if reach > 0.0 else 0
-    n_obstacles = obstacles.shape[0] if w_clr > 0.0 else 0
+    acc = np.empty(1)  # the keep-clear pass adds into an array of positions' costs: one here
+    acc[0] = total
     for k in range(1, n):
-        for o in range(n_others):
-            dx, dy = xs[k] - others[o, k, 0], ys[k] - others[o, k, 1]
-            total += w_sep * hinge2(dx, dy, reach)
-            fx, fy = hinge2_grad(dx, dy, reach, w_sep)
-            gx[k] += fx
-            gy[k] += fy
-        for q in range(n_obstacles):
-            dx, dy = segment_offset(xs[k], ys[k], obstacles[q])
-            total += w_clr * hinge2(dx, dy, obstacles[q, 5])
-            fx, fy = hinge2_grad(dx, dy, obstacles[q, 5], w_clr)
-            gx[k] += fx
-            gy[k] += fy
+        keep_clear_into(k, xs[k:k + 1], ys[k:k + 1], avoided, obstacles, keep_clear_weights, acc, gx[k:k + 1],
+                        gy[k:k + 1])
+    total = acc[0]
     lx = ly = lt = 0.0
     for k in range(h, 0, -1):  # state k = f(state k-1, v_{k-1}, omega_{k-1})
         lx += gx[k]
@@ -272,14 +323,3 @@ def plan_cost_grad(pose, plan, dt, ref, offset, terms, others, obstacles, keep, 
         grad[h + k - 1] = dt * lt
         lt += dt * plan[k - 1] * (ly * co - lx * si)
     return total
-
-
-@njit(cache=True, inline="always")
-def hinge2_grad(dx, dy, reach, w):
-    """d/d(dx, dy) of w max(0, reach - |(dx, dy)|)^2 (zero where the hinge is off or |.| = 0)."""
-    d = math.sqrt(dx * dx + dy * dy)
-    h = reach - d
-    if h <= 0.0 or d == 0.0:
-        return 0.0, 0.0
-    f = -2.0 * w * h / d
-    return f * dx, f * dy

@@ -14,7 +14,7 @@ from typing import Mapping
 
 import numpy as np
 
-from broker_free_sim.cost import robot_costs
+from broker_free_sim.cost import costs_of_followed_plans
 from broker_free_sim.disturbances import MEASUREMENT, PROCESS, SENSING, Actuators, Noise, draw
 from broker_free_sim.messages import Control, TickRecord, State
 from broker_free_sim.metrics import formation_metrics
@@ -131,8 +131,8 @@ class Plant:
         mpc = sc.mpc
         ref = sc.reference.poses(self.t + self.horizon_times)
         tracks, owner = sensing_tracks(poses, self.speeds, sc.neighbours, sc.safety, mpc.horizon, mpc.prediction_dt)
-        costs, states = robot_costs(poses, plans, ref, sc.offsets, sc.neighbours, *self.weights, mpc.prediction_dt,
-                                    sc.safety, tracks, owner)
+        costs, states = costs_of_followed_plans(poses, plans, ref, sc.offsets, sc.neighbours, *self.weights,
+                                                mpc.prediction_dt, sc.safety, tracks, owner)
         errors = np.full(len(self.links), np.nan)
         for n, (i, j) in enumerate(self.links):
             c = fresh.get(j)

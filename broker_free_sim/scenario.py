@@ -27,7 +27,7 @@ DEFAULT_SCENARIO = SCENARIO_DIR / "paper_triangle.toml"
 MODES = ("sync", "async", "realtime")
 NEIGHBOUR_SEEDS = ("newest", "current", "none")
 FIRST_STEPS = ("standstill", "random")
-CONTROLLERS = tuple(controllers_mod.CONTROLLERS)  # broker_free_sim/controllers.py registers them
+CONTROLLER_NAMES = tuple(controllers_mod.CONTROLLERS)  # broker_free_sim/controllers.py registers them
 
 
 @dataclass(frozen=True)
@@ -281,7 +281,7 @@ def from_dict(raw: dict) -> Scenario:
     seed = top.number("seed", 0, lo=0, hi=2**63 - 1, integer=True)
     duration = top.number("duration", 60.0, lo=0.0, lo_open=True)
     dt = top.number("dt", 0.1, lo=0.0, lo_open=True)
-    controller = top.choice("controller", Scenario.controller, CONTROLLERS)
+    controller = top.choice("controller", Scenario.controller, CONTROLLER_NAMES)
     gap_every = top.number("gap_every", Scenario.gap_every, lo=0, hi=1_000_000, integer=True)
     rt = top.table("robots")
     count = rt.number("count", 3, lo=1, integer=True, limit="robots")

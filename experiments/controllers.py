@@ -131,8 +131,8 @@ def main(argv=None) -> int:
         return 2
     out = a.out or cli.default_out_dir("controllers")
     out.mkdir(parents=True, exist_ok=True)
-    from runtime.roles import warm_up
-    warm_up(scenario_mod.load(a.scenarios[0]))
+    from runtime.roles import load_run_kernels
+    load_run_kernels(scenario_mod.load(a.scenarios[0]))
     print(f"{PROG}: {len(jobs)} runs, {a.jobs} at a time, into {out}", file=sys.stderr, flush=True)
     rows, t0 = {}, time.perf_counter()
     try:

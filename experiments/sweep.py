@@ -572,8 +572,8 @@ def execute(args, axes, points, sources, about: str, jobs: int, client) -> int:
             label = ", ".join(a.label(v) for a, v in zip(axes, cell))
             print(f"{PROG}: warning: {label + ': ' if label else ''}{warning}", file=sys.stderr)
     if args.runtime == "inprocess":
-        from runtime.roles import warm_up
-        warm_up(sc)  # compile the numba kernels once, here; the workers load them from the cache
+        from runtime.roles import load_run_kernels
+        load_run_kernels(sc)  # compile the numba kernels once, here; the workers load them from the cache
     t0 = time.perf_counter()
     try:
         rows = sweep(args, axes, points, sources, out, jobs, client)

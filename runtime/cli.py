@@ -15,7 +15,7 @@ from typing import Callable
 from broker_free_sim.faults import JITTER_DISTRIBUTIONS
 from broker_free_sim.formation import GRAPHS, PATTERNS
 from broker_free_sim.controllers import CONTROLLERS as REGISTRY
-from broker_free_sim.scenario import CONTROLLERS, FIRST_STEPS, MODES, NEIGHBOUR_SEEDS, ScenarioError, shipped
+from broker_free_sim.scenario import CONTROLLER_NAMES, FIRST_STEPS, MODES, NEIGHBOUR_SEEDS, ScenarioError, shipped
 
 
 @dataclass(frozen=True)
@@ -68,7 +68,7 @@ FAILURES = "agent failures and real time (distributed runtime)"
 FLAGS = (
     Flag("duration", "duration", "simulated seconds", metavar="S"),
     Flag("controller", "controller", "; ".join(f"{name}: {reg.help}" for name, reg in REGISTRY.items()), str,
-         choices=CONTROLLERS),
+         choices=CONTROLLER_NAMES),
     Flag("gap-every", "gap_every", "every K ticks, measure how far the plans are from the joint optimum "
          "(optimality gap) and from each robot's best response (Nash gap); 0: never (default)", int, "K"),
     Flag("seed", "seed", "run seed (every random draw derives from it)", int),

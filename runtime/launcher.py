@@ -22,7 +22,7 @@ from pathlib import Path
 from runtime import credentials, topology, trace
 from runtime.cli import summary_table
 from runtime.memory import own_share_mb, peak_rss_mb
-from runtime.roles import role_options, run_role, warm_up
+from runtime.roles import load_run_kernels, role_options, run_role
 from runtime.signals import Shutdown, install_signal_handlers
 from runtime.transport import configure_zenoh_runtime
 
@@ -128,7 +128,7 @@ class Launch:
         """Compile what the run's kernels lack (once per version of their sources: numba
         keeps them on disk), in a child of the fork server rather than here, so that this
         process never loads numba; the roles then only load them from the cache."""
-        p = self.ctx.Process(target=warm_up, args=(self.scenario,), name="warm-up")
+        p = self.ctx.Process(target=load_run_kernels, args=(self.scenario,), name="warm-up")
         p.start()
         p.join()
         if p.exitcode != 0:

@@ -24,7 +24,7 @@ import runtime.logger_process  # noqa: E402,F401
 import runtime.plant_process  # noqa: E402,F401
 from broker_free_sim import scenario as scenario_module  # noqa: E402
 from broker_free_sim.controllers import CONTROLLERS  # noqa: E402
-from runtime.roles import warm_up  # noqa: E402
+from runtime.roles import load_run_kernels  # noqa: E402
 
 
 def load_kernels() -> None:
@@ -34,7 +34,7 @@ def load_kernels() -> None:
     sc = scenario_module.load()
     for name, registration in CONTROLLERS.items():
         if registration.distributed:
-            warm_up(replace(sc, controller=name))
+            load_run_kernels(replace(sc, controller=name))
 
 
 load_kernels()

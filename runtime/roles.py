@@ -38,14 +38,14 @@ def role_options(sc, run_id: str, listen, connect, out: Path, quiet: bool, ready
             "bag": str(bag) if bag else None, "trace": trace}
 
 
-def warm_up(sc) -> None:
+def load_run_kernels(sc) -> None:
     """Load (or compile) the kernels of a run's processes in this one (the launcher, the
     benchmarks), so that the children only load them from numba's cache: the controller's
     (distributed ones) and the plant's."""
     from broker_free_sim.plant import Plant  # noqa: PLC0415
     if sc.distributed:
-        from agents.controller import warm_up as warm_up_controller  # noqa: PLC0415
-        warm_up_controller(sc)
+        from agents.controller import load_controller_kernels  # noqa: PLC0415
+        load_controller_kernels(sc)
     Plant(sc).advance({})
 
 
@@ -60,9 +60,9 @@ def role_main(role: str, opts: dict) -> int:
         common = dict(run_id=opts["run_id"], listen=opts.get("listen"), connect=opts.get("connect", []),
                       ready_timeout=opts.get("ready_timeout", 30.0), credentials=opts.get("credentials"))
         if name == "agent":
-            from agents.controller import warm_up as warm_up_controller
+            from agents.controller import load_controller_kernels
             from runtime.agent_process import run_agent
-            warm_up_controller(sc)
+            load_controller_kernels(sc)
             return run_agent(sc, robot, out_dir=Path(opts["out"]) if opts.get("trace", True) else None, **common)
         if name == "plant":
             from runtime.plant_process import run_plant

@@ -3,13 +3,14 @@ costs, exact gradient, joint optimum, gaps, joint PSO."""
 
 import dataclasses
 import itertools
-import math
 
 import numpy as np
 import pytest
 
 from agents import central, gaps, problem, solvers
+from agents.controller import DistributedController, implementation
 from broker_free_sim import scenario
+from broker_free_sim.controllers import CONTROLLERS
 from broker_free_sim.cost import swarm_cost
 from broker_free_sim.model import rollout, shift_plan
 from tests.numeric import central_difference
@@ -212,7 +213,7 @@ def test_gap_meter_gives_zero_for_the_optimum_and_positive_gaps_elsewhere():
     assert all(g > 1e-3 for g in measured)
 
 
-@pytest.mark.parametrize("kind", central.CONTROLLERS)
+@pytest.mark.parametrize("kind", central.CENTRAL_CONTROLLERS)
 def test_a_central_controller_runs_the_paper_scenario_with_the_usual_outputs(tmp_path, kind):
     from runtime.cli import summary_table
     from runtime.inprocess import run_inprocess
@@ -298,3 +299,27 @@ def test_dmpc_converges_to_the_neighbours_best_responses():
     plans = np.array([controls[j].plan for j in range(3)])
     assert gaps.nash_gap(pr, plans) < 1e-4  # measured: 1.2e-5 at the default relaxation
     assert all(a.last_spreads[-1] < a.last_spreads[0] / 100 for a in agents)  # the steps shrink
+
+
+# ---------------------------------------------------------------- the registry
+
+
+@pytest.mark.parametrize("name", list(CONTROLLERS))
+def test_every_registration_names_a_class_of_its_kind(name):
+    """broker_free_sim/controllers.py names each implementation as a "module:Class" string
+    that agents.controller.implementation imports when a run starts: a class renamed or
+    moved fails here. Distributed ones are DistributedControllers (one per robot, the
+    exchange's contract), central ones CentralControllers (one for the team); the field
+    that counts the rounds names a field of the swarm or a parameter of the controller."""
+    registration = CONTROLLERS[name]
+    cls = implementation(name)
+    assert isinstance(cls, type)
+    assert issubclass(cls, DistributedController if registration.distributed else central.CentralController)
+    assert not issubclass(cls, central.CentralController if registration.distributed else DistributedController)
+    table, _, key = registration.rounds.partition(".")
+    if table == "swarm":
+        assert key in {f.name for f in dataclasses.fields(scenario.Swarm)}
+    elif table:
+        assert table == name and key in registration.params
+    else:
+        assert not registration.distributed  # a central solver with no rounds to count

@@ -1,5 +1,4 @@
 import numpy as np
-import pytest
 
 from agents import cpso
 from agents.controller import create as Agent, robot_rng
@@ -81,3 +80,54 @@ def test_best_particles_do_not_get_worse_over_generations(small_paper):
     run.tick()
     for a in run.agents:
         assert np.all(np.diff(a.last_costs) <= 1e-12)  # stale-cost global best is monotone
+
+
+def _agent_in_its_first_round(name, overrides):
+    """Robot 0's CPSO agent of `name` in the first round of tick 0: its GenerationInputs gathered."""
+    from broker_free_sim.messages import State
+    sc = scenario.load(name, overrides)
+    agent = Agent(sc, 0)
+    step = agent.control_step(State(0, 0, 0.0, np.asarray(sc.initial_poses[0], float)))
+    next(step)
+    step.send([])  # begin, then the rounds up to the first exchange
+    return sc, agent
+
+
+def test_the_generation_kernels_inputs_are_its_parameters_by_name():
+    import inspect
+    names = tuple(inspect.signature(cpso.generation.py_func).parameters)
+    assert names == ("best", "w", "do_move") + cpso.GenerationInputs._fields
+
+
+def test_a_generation_evaluates_and_moves_as_the_swarms_public_steps_do():
+    """One generation of the fused kernel against the pieces it fuses, called by name
+    elsewhere: its costs are cost.swarm_cost's (eq. 8 with P and Q, the keep-clear terms,
+    the obstacles) and its move is move()'s with the agent's Bounds, c1 and c2. P != Q,
+    c1 != c2 and every pair of bounds differ, so any two inputs handed over in each other's
+    place change the result."""
+    from broker_free_sim.cost import swarm_cost
+    sc, agent = _agent_in_its_first_round("corridor", {"mpc.P": [0.3, 0.2, 0.01], "mpc.Q": [0.1, 0.05, 0.002],
+                                                        "swarm.c1": 1.5, "swarm.c2": 2.5,
+                                                        "safety.min_separation": 0.5})  # robots start 0.3 apart
+    inputs = agent._inputs
+    assert not np.allclose(inputs.P, inputs.Q) and inputs.c1 != inputs.c2
+    rng = np.random.default_rng(3)
+    b = agent.bounds
+    fresh = cpso.initial_swarm([], b.lo, b.hi, 40, rng)
+    fresh.v = rng.uniform(-b.vmax[:, None], b.vmax[:, None], fresh.x.shape)
+    r = rng.random((2,) + fresh.x.shape)
+    mine = cpso.SwarmState(fresh.x.copy(), fresh.v.copy(), fresh.pbest.copy(), fresh.pbest_cost.copy())
+    spread, cost, best = cpso.generation(0, 0.7, True, *inputs._replace(
+        x=mine.x, v=mine.v, pbest=mine.pbest, pbest_cost=mine.pbest_cost, r=r))
+
+    avoided = agent.cost_context()[1]
+    args = (agent._pose, fresh.x.T, sc.mpc.prediction_dt, agent._ref, agent.offset, sc.mpc.P, sc.mpc.Q,
+            agent.neighbour_states(), agent.nb_offsets)
+    costs = swarm_cost(*args, sc.safety, avoided)
+    assert (costs > swarm_cost(*args) + 1.0).all()  # the keep-clear terms take part
+    np.testing.assert_allclose(mine.pbest_cost, costs, rtol=1e-13)
+    cpso.update_bests(fresh, costs)
+    assert (best, cost) == (fresh.best, fresh.gbest_cost)
+    cpso.move(fresh, 0.7, 1.5, 2.5, b, r)
+    np.testing.assert_array_equal(mine.x, fresh.x)
+    np.testing.assert_array_equal(mine.v, fresh.v)

@@ -206,8 +206,8 @@ def parse(name: str, args: list[str], monkeypatch, load: bool = True) -> None:
 def kernels():
     """The numba kernels loaded once (or compiled), not in each page's first run."""
     from broker_free_sim import scenario
-    from runtime.roles import warm_up
-    warm_up(scenario.load("paper_tuned"))
+    from runtime.roles import load_run_kernels
+    load_run_kernels(scenario.load("paper_tuned"))
 
 
 def serial(fn, jobs, workers, on_retry=None):
