@@ -121,7 +121,7 @@ def main(argv=None, prog: str = "formation-mpc run") -> int:
         return run_one_role(parser, args, sc, out, record)
     if args.inprocess:
         bag = out / "bag" if args.bag else None
-        return then_bag(parser, args, out, run_inprocess(parser, sc, out, args.quiet, record, bag))
+        return then_bag(parser, args, out, inprocess_main(parser, sc, out, args.quiet, record, bag))
     if not sc.distributed:
         parser.error(f"controller {sc.controller} is one solver for the whole team, not one process per robot: "
                      "run it with --inprocess")
@@ -203,7 +203,9 @@ def replay(parser, args) -> int:
     return 0
 
 
-def run_inprocess(parser, sc, out: Path, quiet: bool, record, bag: Path | None = None) -> int:
+def inprocess_main(parser, sc, out: Path, quiet: bool, record, bag: Path | None = None) -> int:
+    """--inprocess: the run in this process (runtime/inprocess.py's run_inprocess) after its checks; the exit
+    status (128 + N when signal N stopped it)."""
     from runtime.inprocess import central_faults, run_inprocess
     from runtime.signals import Shutdown, shutdown_on_signals
     if sc.network.mode != "sync":

@@ -83,13 +83,14 @@ class PlantProcess:
         if self.realtime:  # tick k starts at t_start + k period
             node.take_until(self.take_in, deadline=self.t_start + k * self.period)
         t0 = time.monotonic()
-        waited = [j for j in range(self.scenario.robots) if liveliness.ready(liveliness.agent(j)) in node.alive]
+        # the robots whose control of this tick the plant waits for: those ready as its state goes out
+        awaited = [j for j in range(self.scenario.robots) if liveliness.ready(liveliness.agent(j)) in node.alive]
         for s in plant.states():
             node.publish(s)
         deadline = t0 + (self.period if self.realtime else self.scenario.network.control_timeout)
-        node.take_until(self.take_in, lambda: not self.missing_controls(k, waited), deadline, block_on="control/*")
+        node.take_until(self.take_in, lambda: not self.missing_controls(k, awaited), deadline, block_on="control/*")
         if self.realtime:
-            self.deadline_misses += len(self.missing_controls(k, waited))
+            self.deadline_misses += len(self.missing_controls(k, awaited))
         record = plant.advance(self.controls)
         node.publish(record)
         if self.trace is not None:
