@@ -19,7 +19,7 @@ from broker_free_sim.disturbances import MEASUREMENT, PROCESS, SENSING, Actuator
 from broker_free_sim.messages import Control, TickRecord, State
 from broker_free_sim.metrics import formation_metrics
 from broker_free_sim.model import step as model_step
-from broker_free_sim.safety import SafetyMeter, sensed_states, sensing_tracks
+from broker_free_sim.safety import SafetyMeter, pair_distances, sensed_states, sensing_tracks
 from broker_free_sim.scenario import Scenario
 
 
@@ -32,6 +32,7 @@ class Plant:
         self.speeds = np.zeros(scenario.robots)  # v applied over the last tick: what sensing reports
         self.safety = SafetyMeter(scenario.safety, scenario.robots)
         self.tick = 0
+        self._distances: tuple[int, np.ndarray] | None = None  # (tick, pair distances of its poses)
         m = scenario.robots
         self.last_plan: list[tuple[int, np.ndarray] | None] = [None] * m  # (tick, plan) per robot
         self.fallback_ticks = np.zeros(m, np.int64)
@@ -53,10 +54,17 @@ class Plant:
     def done(self) -> bool:
         return self.tick >= self.scenario.ticks
 
+    def distances(self) -> np.ndarray:
+        """(M, M) centre distances of this tick's true poses (safety.pair_distances), computed
+        once a tick for what the robots sense, the safety metrics and the closed-loop cost."""
+        if self._distances is None or self._distances[0] != self.tick:
+            self._distances = (self.tick, pair_distances(self.poses))
+        return self._distances[1]
+
     def states(self) -> list[State]:
         """Each robot's pose, and what it senses of the others (safety.sense_radius): as its
         sensors measure them (the truth plus the measurement noise)."""
-        sensed = sensed_states(self.poses, self.speeds, self.scenario.safety)
+        sensed = sensed_states(self.poses, self.speeds, self.scenario.safety, self.distances())
         out = []
         for j in range(self.scenario.robots):
             pose = self.poses[j] + self.measurement_noise.of(j, self.tick)
@@ -93,7 +101,7 @@ class Plant:
         sc, m = self.scenario, self.scenario.robots
         ref = sc.reference.poses(self.t)
         e_t, e_f, slots = formation_metrics(self.poses, sc.offsets, ref, sc.neighbours)
-        separation, clearance = self.safety.measure(self.tick, self.t, self.poses)
+        separation, clearance = self.safety.measure(self.tick, self.t, self.poses, self.distances())
         contacts = self.safety.onsets_now
         poses = self.poses.copy()
         fresh = {j: c for j, c in controls.items() if c.tick == self.tick}
@@ -130,7 +138,8 @@ class Plant:
         sc = self.scenario
         mpc = sc.mpc
         ref = sc.reference.poses(self.t + self.horizon_times)
-        tracks, owner = sensing_tracks(poses, self.speeds, sc.neighbours, sc.safety, mpc.horizon, mpc.prediction_dt)
+        tracks, owner = sensing_tracks(poses, self.speeds, sc.neighbours, sc.safety, mpc.horizon, mpc.prediction_dt,
+                                       self.distances())
         costs, states = costs_of_followed_plans(poses, plans, ref, sc.offsets, sc.neighbours, *self.weights,
                                                 mpc.prediction_dt, sc.safety, tracks, owner)
         errors = np.full(len(self.links), np.nan)
