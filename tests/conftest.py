@@ -8,6 +8,7 @@ import pytest
 from hypothesis import Phase, settings
 
 from broker_free_sim import scenario
+from tests.support import SMALL, overrides
 
 # Hypothesis (tests/test_properties.py): the same examples every run, bounded, no deadline on
 # a loaded machine; HYPOTHESIS_PROFILE=thorough draws ten times as many, at random.
@@ -25,4 +26,4 @@ def paper():
 @pytest.fixture
 def small_paper():
     """The paper scenario, 2 s with a reduced swarm: quick closed-loop runs."""
-    return scenario.load(None, {"duration": 2.0, "swarm.particles": 30, "swarm.generations": 20})
+    return scenario.load(None, overrides("--duration", "2", *SMALL))

@@ -7,7 +7,6 @@ import math
 import signal
 import struct
 import subprocess
-import sys
 from collections import Counter, defaultdict
 from pathlib import Path
 
@@ -27,10 +26,9 @@ from broker_free_sim.model import rollout
 from broker_free_sim.runlog import safety_summary, summary, write_outputs
 from runtime.inprocess import InProcessRun
 from viz import bag as bagmod
+from tests.support import EXACT, PYTHON, ROOT, launch_main, metrics, run_to_end
 from viz.bag import TYPESTORE, attach_bag, export_run, reindex
-from viz.plots import load_metrics
 
-ROOT = Path(__file__).resolve().parent.parent
 SHORT = {"duration": 1.5, "swarm.particles": 10, "swarm.generations": 5, "robots.radius": 0.02,
          "plant.measurement_noise": [0.002, 0.002], "network.kill": ["1@0.4"], "network.restart": ["1@0.8"]}
 
@@ -107,7 +105,7 @@ def metadata(path: Path) -> dict:
 
 def test_every_pose_and_input_equals_metrics_csv_with_rosbags_reader(run):
     sc, out, _, _ = run
-    cols = load_metrics(out / "metrics.csv")
+    cols = metrics(out)
     ticks = len(cols["tick"])
     assert ticks == sc.ticks
     topics = rosbags_messages(out / "live")
@@ -133,7 +131,7 @@ def test_every_pose_and_input_equals_metrics_csv_with_rosbags_reader(run):
 
 def test_the_mcap_library_reads_the_same_poses_and_inputs(run):
     sc, out, _, _ = run
-    cols = load_metrics(out / "metrics.csv")
+    cols = metrics(out)
     raw = mcap_raw(out / "live")
     for j in range(sc.robots):
         poses = [(ns, cdr_pose_stamped(data)) for ns, data in raw[f"/robot_{j}/pose"]]
@@ -196,7 +194,7 @@ def test_plans_start_at_the_told_pose_and_measured_poses_are_what_the_agents_wer
         assert np.allclose(np.cos(got[:, 2] - expected[:, 2]), 1.0)
         assert [p.header.stamp.sec * 10**9 + p.header.stamp.nanosec for p in path.poses] == [
             ns + i * step for i in range(sc.mpc.horizon)]
-    cols = load_metrics(out / "metrics.csv")
+    cols = metrics(out)
     measured = topics["/robot_0/measured_pose"]
     told = [states[(0, k)].pose for k in range(sc.ticks)]
     assert [(m.pose.position.x, m.pose.position.y) for _, m in measured] == [(p[0], p[1]) for p in told]
@@ -263,7 +261,7 @@ def pose_ticks(raw) -> list[int]:
 
 def test_a_killed_writer_leaves_a_bag_readable_up_to_its_last_chunk(tmp_path):
     bag = tmp_path / "killed"
-    child = subprocess.run([sys.executable, "-c", CHILD, str(bag)], cwd=ROOT, capture_output=True, timeout=120)
+    child = subprocess.run([PYTHON, "-c", CHILD, str(bag)], cwd=ROOT, capture_output=True, timeout=120)
     assert child.returncode == -signal.SIGKILL, child.stderr.decode()
     assert not (bag / "metadata.yaml").exists()
     with pytest.raises((ReaderError, FileNotFoundError)):  # no metadata.yaml: rosbags cannot open it as it is
@@ -356,12 +354,11 @@ def test_launch_bag_flag_writes_a_bag_beside_the_run(tmp_path, capsys):
 def test_a_distributed_runs_logger_writes_the_live_bag_of_the_in_process_run(tmp_path):
     """--bag on a distributed run: the logger writes the bag as it hears the run (plans
     included), and its poses, inputs and plans are the in-process run's, byte for byte."""
-    args = ["--duration", "0.5", "--particles", "8", "--generations", "3", "--exchange-timeout", "30", "--quiet",
-            "--bag"]
-    for name, extra in (("d", []), ("i", ["--inprocess"])):
-        p = subprocess.run([sys.executable, str(ROOT / "launch.py"), *args, *extra, "--out", str(tmp_path / name)],
-                           cwd=ROOT, capture_output=True, text=True, timeout=180)
-        assert p.returncode == 0, p.stderr
+    args = ["--duration", "0.5", "--particles", "8", "--generations", "3", *EXACT, "--quiet", "--bag"]
+    code, _, err = run_to_end(*args, "--out", tmp_path / "d", timeout=180)
+    assert code == 0, err
+    code, err = launch_main(*args, "--inprocess", "--out", tmp_path / "i")
+    assert code == 0, err
     d, i = mcap_raw(tmp_path / "d" / "bag"), mcap_raw(tmp_path / "i" / "bag")
     topics = [f"/robot_{j}/{what}" for j in range(3) for what in ("pose", "cmd_vel", "plan")]
     assert all(len(d[t]) == 5 for t in topics)

@@ -4,8 +4,6 @@ chatter; the same in both runtimes."""
 
 from __future__ import annotations
 
-import json
-
 import numpy as np
 import pytest
 
@@ -15,6 +13,7 @@ from broker_free_sim.completion import completion
 from broker_free_sim.passing import ghost_params, with_ghosts
 from broker_free_sim.validation import ScenarioError
 from runtime.inprocess import run_inprocess
+from tests.support import EXACT, distributed, inprocess, summary
 
 SQUARE = 0.13 * np.array([[-1.0, 0.0], [0.0, -1.0], [1.0, 0.0], [0.0, 1.0]])  # swap's deadlock: 0.18 m apart
 
@@ -140,14 +139,11 @@ def test_robots_that_only_sense_each_other_do_not_chatter(tmp_path):
 def test_the_convention_and_the_observed_tracks_are_the_same_in_both_runtimes(tmp_path):
     """dmpc on swap over a ring (robot j senses the robot opposite, which it shares no plan
     with) under 30 % loss: the robots meet and pass within the 3 s."""
-    from tests.test_distributed import EXACT, inprocess, run_to_end
     toml = tmp_path / "swap_ring.toml"
     toml.write_text('base = "swap"\nname = "swap_ring"\n[graph]\nkind = "ring"\n[safety]\nsense_radius = 1.5\n')
     args = [toml, "--controller", "dmpc", "--iterations", "4", "--duration", "3", "--drop", "0.3", *EXACT]
-    code, _, err = run_to_end(*args, "--quiet", "--no-record", "--out", tmp_path / "d")
-    assert code == 0, err
-    assert (tmp_path / "d" / "metrics.csv").read_text() == inprocess(tmp_path, "i", *args)
-    d, i = (json.loads((tmp_path / n / "summary.json").read_text()) for n in ("d", "i"))
+    assert distributed(tmp_path, "d", *args) == inprocess(tmp_path, "i", *args)
+    d, i = summary(tmp_path / "d"), summary(tmp_path / "i")
     assert d["completion"] == i["completion"] and d["safety"] == i["safety"]
     assert d["safety"]["min_separation"] < 0.3  # they met
     off = run(tmp_path, "off", toml, controller="dmpc", duration=3.0, **{"dmpc.iterations": 4,

@@ -20,7 +20,7 @@ from broker_free_sim import scenario
 from experiments import dispatch, sweep
 from runtime.launcher import free_ports
 from tests import dispatch_jobs
-from tests.proc_util import ROOT, pid_alive, wait_for
+from tests.support import ROOT, pid_alive, wait_for
 
 distributed = pytest.importorskip("distributed", reason="Dask distributed is in the test extra")
 

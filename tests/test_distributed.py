@@ -4,7 +4,6 @@ Every process is started through launch.py on 127.0.0.1 and cleaned up by PID.""
 
 from __future__ import annotations
 
-import contextlib
 import json
 import os
 import signal
@@ -12,28 +11,9 @@ import time
 
 import pytest
 
-from tests.proc_util import (ROOT, finish, kill_all, launch, make_credentials, metrics, peer_config, pid_alive,
-                             read_pids, start_roles, wait_for)
-
-SMALL = ["--particles", "30", "--generations", "20"]
-EXACT = ["--exchange-timeout", "30"]  # bit-for-bit runs: a stall on a loaded machine must not become a miss
-
-
-def run_to_end(*args, timeout=120):
-    p = launch(*args)
-    try:
-        out, err = p.communicate(timeout=timeout)
-    finally:
-        if p.poll() is None:
-            p.kill()
-            p.communicate()
-    return p.returncode, out, err
-
-
-def inprocess(tmp_path, name, *args):
-    code, _, err = run_to_end(*args, "--inprocess", "--quiet", "--no-record", "--out", tmp_path / name)
-    assert code == 0, err
-    return (tmp_path / name / "metrics.csv").read_text()
+from tests.support import (EXACT, SMALL, all_gone, distributed, finish, index_values, inprocess, make_credentials,
+                           metrics, peer_config, pid_alive, png_size, run_to_end, running, start_roles, summary,
+                           temporal, wait_for)
 
 
 @pytest.mark.parametrize("args", [
@@ -41,48 +21,18 @@ def inprocess(tmp_path, name, *args):
     ["scenarios/ring5.toml", "--duration", "2", *SMALL, *EXACT],      # 5 robots on a ring
 ], ids=["paper", "ring5"])
 def test_sync_run_matches_inprocess(tmp_path, args):
-    code, _, err = run_to_end(*args, "--quiet", "--no-record", "--out", tmp_path / "d")
-    assert code == 0, err
-    distributed = (tmp_path / "d" / "metrics.csv").read_text()
-    assert distributed == inprocess(tmp_path, "i", *args)
-    summary = json.loads((tmp_path / "d" / "summary.json").read_text())
-    assert summary["runtime"] == "distributed"
-    m = summary["messages"]
-    robots, ticks, gens = summary["robots"], summary["ticks"], 20
+    assert distributed(tmp_path, "d", *args) == inprocess(tmp_path, "i", *args)
+    s = summary(tmp_path / "d")
+    assert s["runtime"] == "distributed"
+    m = s["messages"]
+    robots, ticks, gens = s["robots"], s["ticks"], 20
     assert m["sent"] == robots * ticks * (gens + 1)
     assert m["missed"] == 0 and m["rejected"] == 0 and m["overflow"] == 0
-    assert m == json.loads((tmp_path / "i" / "summary.json").read_text())["messages"]  # bytes included
-    assert set(summary["step_time_ms"]) >= {"median", "p95", "compute", "wait"}
+    assert m == summary(tmp_path / "i")["messages"]  # bytes included
+    assert set(s["step_time_ms"]) >= {"median", "p95", "compute", "wait"}
     pids = json.loads((tmp_path / "d" / "processes.json").read_text())["pids"]
     assert len(pids) == robots + 3  # launcher, its fork server, plant, agents
     assert not any(pid_alive(pid) for role, pid in pids.items() if role != "launcher")
-
-
-def ticks_written(out) -> int:
-    path = out / "metrics.csv"
-    return max(0, len(path.read_text().splitlines()) - 1) if path.exists() else 0
-
-
-@contextlib.contextmanager
-def running(out, *args, min_ticks=5, **popen):
-    """A launched run that has completed `min_ticks`; yields (process, pids); every process
-    it started is gone afterwards, whatever the test did."""
-    p = launch(*args, "--quiet", "--out", out, **popen)
-    pids = {}
-    try:
-        pids = read_pids(out)
-        if min_ticks:
-            assert wait_for(lambda: ticks_written(out) >= min_ticks, 60), "no tick was completed"
-        yield p, pids
-    finally:
-        if p.poll() is None:
-            p.kill()
-            p.communicate()
-        kill_all(pids.values())
-
-
-def all_gone(pids, timeout=5.0) -> bool:
-    return wait_for(lambda: not any(pid_alive(pid) for pid in pids.values()), timeout)
 
 
 def test_sigterm_ends_every_process_and_keeps_completed_ticks(tmp_path):
@@ -93,8 +43,7 @@ def test_sigterm_ends_every_process_and_keeps_completed_ticks(tmp_path):
         assert p.returncode == 128 + signal.SIGTERM
         assert all_gone(pids)
         rows = (out / "metrics.csv").read_text().splitlines()
-        summary = json.loads((out / "summary.json").read_text())
-        assert 1 < len(rows) - 1 == summary["ticks"] < 600
+        assert 1 < len(rows) - 1 == summary(out)["ticks"] < 600
 
 
 def test_sigint_like_ctrl_c_on_the_process_group(tmp_path):
@@ -104,7 +53,7 @@ def test_sigint_like_ctrl_c_on_the_process_group(tmp_path):
         p.communicate(timeout=15)
         assert p.returncode == 128 + signal.SIGINT
         assert all_gone(pids)
-        assert json.loads((out / "summary.json").read_text())["ticks"] >= 5
+        assert summary(out)["ticks"] >= 5
 
 
 def test_a_dead_agent_is_reported_and_the_others_are_stopped(tmp_path):
@@ -115,7 +64,7 @@ def test_a_dead_agent_is_reported_and_the_others_are_stopped(tmp_path):
         assert p.returncode == 1
         assert "agent:1" in err and "SIGKILL" in err
         assert all_gone(pids)
-        assert json.loads((out / "summary.json").read_text())["ticks"] > 0
+        assert summary(out)["ticks"] > 0
 
 
 def test_killing_the_launcher_takes_its_children_down(tmp_path):
@@ -134,7 +83,7 @@ def test_roles_started_by_hand_with_credentials_give_the_launchers_result(tmp_pa
     procs, _ = start_roles(["plant", "agent:0", "agent:1", "agent:2"], "byhand", args, tmp_path / "roles", creds)
     assert finish(procs) == [0, 0, 0, 0]
     assert (tmp_path / "roles" / "metrics.csv").read_text() == inprocess(tmp_path, "i", *args)
-    assert json.loads((tmp_path / "roles" / "summary.json").read_text())["authenticated"] is True
+    assert summary(tmp_path / "roles")["authenticated"] is True
 
 
 def test_missing_peers_fail_with_status_1_and_a_clear_error(tmp_path):
@@ -154,8 +103,6 @@ def test_bad_role_exits_2(tmp_path):
 
 def test_distributed_run_leaves_recording_and_figures(tmp_path):
     from rerun.chunk import RrdReader
-
-    from tests.test_viz import index_values, png_size, temporal
     out = tmp_path / "rec"
     code, _, err = run_to_end("--duration", "2", *SMALL, "--quiet", "--out", out)
     assert code == 0, err
@@ -174,8 +121,6 @@ def test_distributed_run_leaves_recording_and_figures(tmp_path):
 
 def test_ctrl_c_on_a_recorded_run_leaves_a_valid_recording_and_no_process(tmp_path):
     import subprocess
-
-    from tests.test_viz import index_values, temporal
     out = tmp_path / "rec"
     with running(out, "--duration", "60", min_ticks=25, start_new_session=True) as (p, pids):
         os.killpg(p.pid, signal.SIGINT)  # what a terminal's Ctrl-C does
@@ -185,7 +130,7 @@ def test_ctrl_c_on_a_recorded_run_leaves_a_valid_recording_and_no_process(tmp_pa
         verify = subprocess.run(["rerun", "rrd", "verify", str(out / "run.rrd")], capture_output=True, text=True,
                                 timeout=60)
         assert verify.returncode == 0, verify.stderr
-        ticks = json.loads((out / "summary.json").read_text())["ticks"]
+        ticks = summary(out)["ticks"]
         logged = index_values(temporal(out / "run.rrd")["/metrics/e_F"], "tick")
         assert logged == list(range(len(logged))) and 25 <= len(logged) <= ticks  # every tick up to the stop
 
@@ -223,9 +168,9 @@ def test_malformed_messages_are_rejected_counted_and_change_nothing(tmp_path):
             assert p.poll() is None, "the run ended before the garbage was sent"
         p.communicate(timeout=90)
         assert p.returncode == 0
-    summary = json.loads((out / "summary.json").read_text())
+    s = summary(out)
     # best/0 and best/2 reach two agents each, state/1 one agent, control/2 the plant: 6 x 60
-    assert summary["messages"]["rejected"] == 6 * 60 and summary["ticks"] == 150
+    assert s["messages"]["rejected"] == 6 * 60 and s["ticks"] == 150
     assert (out / "metrics.csv").read_text() == inprocess(tmp_path, "i", *args)
 
 
@@ -233,7 +178,6 @@ def test_an_alive_but_silent_agent_gets_the_fallback_and_its_particles_are_misse
     """Robot 1's agent holds its liveliness tokens and never speaks: the plant waits out
     control_timeout every tick and applies the fallback (standstill: it never had a plan);
     its neighbours miss its particle every generation but go on."""
-    import numpy as np
     import zenoh
 
     from broker_free_sim import scenario
@@ -250,25 +194,23 @@ def test_an_alive_but_silent_agent_gets_the_fallback_and_its_particles_are_misse
         finally:
             for t in tokens:
                 t.undeclare()
-    summary = json.loads((out / "summary.json").read_text())
-    assert summary["ticks"] == ticks and summary["fallback_ticks"] == ticks  # robot 1's, every tick
-    assert summary["step_time_ms"]["median"] >= 1e3 * control_timeout
+    s = summary(out)
+    assert s["ticks"] == ticks and s["fallback_ticks"] == ticks  # robot 1's, every tick
+    assert s["step_time_ms"]["median"] >= 1e3 * control_timeout
     cols = metrics(out)
     for name in ("x_1", "y_1", "theta_1", "v_1", "omega_1"):  # robot 1 stood still
         assert (cols[name] == cols[name][0]).all() and (name[0] not in "vo" or cols[name][0] == 0), name
     assert (cols["x_0"] != cols["x_0"][0]).any()  # robot 0 moved
     for link in ("1->0", "1->2"):
-        assert summary["messages"]["links"][link]["received"] == 0
-        assert summary["messages"]["links"][link]["missed"] == ticks * gens
+        assert s["messages"]["links"][link]["received"] == 0
+        assert s["messages"]["links"][link]["missed"] == ticks * gens
 
 
 def test_a_team_of_one_runs_distributed_as_inprocess(tmp_path):
     """--robots 1: one agent with no links, the plant and the launcher; it ran its ticks and
     then the plant died in the summary (link_prediction_errors of no links)."""
     args = ["--robots", "1", "--duration", "0.5", "--particles", "5", "--generations", "3", *EXACT]
-    code, _, err = run_to_end(*args, "--quiet", "--no-record", "--out", tmp_path / "d")
-    assert code == 0, err
-    assert (tmp_path / "d" / "metrics.csv").read_text() == inprocess(tmp_path, "i", *args)
-    summary = json.loads((tmp_path / "d" / "summary.json").read_text())
-    assert summary["robots"] == 1 and summary["ticks"] == 5 and summary["messages"]["links"] == {}
-    assert summary["prediction_error"]["links"] == {}
+    assert distributed(tmp_path, "d", *args) == inprocess(tmp_path, "i", *args)
+    s = summary(tmp_path / "d")
+    assert s["robots"] == 1 and s["ticks"] == 5 and s["messages"]["links"] == {}
+    assert s["prediction_error"]["links"] == {}

@@ -24,7 +24,7 @@ from pathlib import Path
 
 import pytest
 
-from tests.proc_util import ROOT
+from tests.support import ROOT
 
 PAGES = [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))]
 SHELLS = {"bash", "sh", "shell", "console"}

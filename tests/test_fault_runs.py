@@ -8,29 +8,16 @@ time decides the details: never a bound relative to a transient of the run itsel
 from __future__ import annotations
 
 import contextlib
-import json
 import os
 import signal
 
 import numpy as np
 import pytest
 
-from broker_free_sim import scenario
 from broker_free_sim.faults import FaultModel
 from broker_free_sim.metrics import formation_error
-from tests.proc_util import metrics
-from tests.test_distributed import EXACT, SMALL, inprocess, run_to_end, running
-
-
-def distributed(tmp_path, name, *args, timeout=120):
-    code, _, err = run_to_end(*args, "--quiet", "--no-record", "--out", tmp_path / name, timeout=timeout)
-    assert code == 0, err
-    out = tmp_path / name
-    return (out / "metrics.csv").read_text(), json.loads((out / "summary.json").read_text())
-
-
-def summary_of(tmp_path, name):
-    return json.loads((tmp_path / name / "summary.json").read_text())
+from tests.support import (EXACT, SMALL, distributed, inprocess, launch_main, metrics, run_to_end, running, scenario_of,
+                           summary, temporal)
 
 
 @pytest.mark.parametrize("faults", [["--delay", "10", "--jitter", "5", "--drop", "0.2"], ["--bandwidth", "250"]],
@@ -39,24 +26,20 @@ def test_sync_delays_and_bandwidth_are_simulated_alike_in_both_runtimes(tmp_path
     """A delay or a slow link changes what the robots know (the run differs from the one
     without), the same in both runtimes: every value and every count, bytes included."""
     args = ["--duration", "2", *SMALL, *EXACT]
-    csv, s = distributed(tmp_path, "d", *args, *faults)
+    csv = distributed(tmp_path, "d", *args, *faults)
     assert csv == inprocess(tmp_path, "i", *args, *faults)
     assert csv != inprocess(tmp_path, "perfect", *args)
-    assert s["messages"] == summary_of(tmp_path, "i")["messages"]
+    s = summary(tmp_path / "d")
+    assert s["messages"] == summary(tmp_path / "i")["messages"]
     assert s["messages"]["missed"] > 0  # rounds that went on without a newer particle
 
 
 def test_sync_with_30_percent_drops_matches_inprocess(tmp_path):
     args = ["--duration", "3", *SMALL, *EXACT, "--drop", "0.3"]
-    csv, summary = distributed(tmp_path, "d", *args)
-    assert csv == inprocess(tmp_path, "i", *args)
-    m = summary["messages"]
+    assert distributed(tmp_path, "d", *args) == inprocess(tmp_path, "i", *args)
+    m = summary(tmp_path / "d")["messages"]
     assert 0.25 < m["dropped"] / (m["received"] + m["dropped"]) < 0.35
-    assert summary["messages"] == summary_of(tmp_path, "i")["messages"]
-
-
-def mean_last_half_e_f(out) -> float:
-    return json.loads((out / "summary.json").read_text())["formation_error"]["mean_last_half"]
+    assert m == summary(tmp_path / "i")["messages"]
 
 
 def test_async_with_delay_and_jitter_keeps_the_formation(tmp_path):
@@ -64,11 +47,12 @@ def test_async_with_delay_and_jitter_keeps_the_formation(tmp_path):
     has. Bound: 5x the formation error of the in-process run without any communication
     (measured here: 1.6-1.8x; a controller that lost the formation is at 100x)."""
     args = ["paper_tuned", "--duration", "5"]
-    _, s = distributed(tmp_path, "a", *args, "--mode", "async", "--delay", "2", "--jitter", "2",
-                       "--jitter-distribution", "exponential")
+    distributed(tmp_path, "a", *args, "--mode", "async", "--delay", "2", "--jitter", "2",
+                "--jitter-distribution", "exponential")
     inprocess(tmp_path, "cut", *args, "--drop", "1")
+    s = summary(tmp_path / "a")
     assert s["ticks"] == 50 and s["mode"] == "async"
-    assert s["formation_error"]["mean_last_half"] < 5 * mean_last_half_e_f(tmp_path / "cut")
+    assert s["formation_error"]["mean_last_half"] < 5 * summary(tmp_path / "cut")["formation_error"]["mean_last_half"]
     assert s["messages"]["missed"] > 0  # rounds without a newer particle: it was still on its way
 
 
@@ -89,14 +73,9 @@ def expected_drops(sc, ticks, generations):
 @pytest.mark.parametrize("runtime", ["inprocess", "distributed"])
 def test_burst_loss_and_partition_counts_match_the_fault_model(tmp_path, runtime):
     args = ["--duration", "3", *SMALL, *EXACT, "--burst", "0.05", "0.3", "--partition", "0|1,2@1-2"]
-    if runtime == "inprocess":
-        inprocess(tmp_path, "r", *args)
-        s = summary_of(tmp_path, "r")
-    else:
-        _, s = distributed(tmp_path, "r", *args)
-    sc = scenario.load(None, {"duration": 3.0, "swarm.particles": 30, "swarm.generations": 20, "network.faults.burst": [0.05, 0.3],
-                              "network.faults.partitions": ["0|1,2@1-2"]})
-    want = expected_drops(sc, s["ticks"], 20)
+    (inprocess if runtime == "inprocess" else distributed)(tmp_path, "r", *args)
+    s = summary(tmp_path / "r")
+    want = expected_drops(scenario_of(*args), s["ticks"], 20)
     got = {link: c["dropped"] for link, c in s["messages"]["links"].items() if c["dropped"]}
     assert got == want
     assert want["0->1"] >= 21 * 10 and want["1->0"] >= 21 * 10  # the partition alone: 10 ticks x 21
@@ -105,11 +84,15 @@ def test_burst_loss_and_partition_counts_match_the_fault_model(tmp_path, runtime
 
 
 def test_total_loss_is_uncoordinated_tracking_as_in_process(tmp_path):
-    args = ["--duration", "4", "--drop", "1"]
-    csv, s = distributed(tmp_path, "cut", *args, *EXACT, timeout=60)
+    """Every particle dropped: no agent waits for one. A single wait would last the whole
+    exchange timeout, 600 s, far beyond the 120 s the run is given: it would fail. (With
+    30 s a run of 40 ticks on a loaded machine could reach the bound without waiting.)"""
+    args = ["--duration", "4", *SMALL, "--drop", "1"]
+    csv = distributed(tmp_path, "cut", *args, "--exchange-timeout", "600", timeout=120)
+    s = summary(tmp_path / "cut")
     m = s["messages"]
     assert s["ticks"] == 40 and m["received"] == 0 and m["dropped"] == m["sent"] * 2
-    assert s["wall_time_s"] < 30  # nobody waited for a dropped particle
+    assert s["wall_time_s"] < 600  # nobody waited for a dropped particle
     assert csv == inprocess(tmp_path, "i", *args)  # each robot tracks its own slot, the same in both runtimes
 
 
@@ -131,15 +114,14 @@ def test_killed_agent_is_survived_and_reported(tmp_path):
     code, _, err = run_to_end(*args, "--quiet", "--out", out)
     assert code == 0, err
     inprocess(tmp_path, "i", *args)
-    s = json.loads((out / "summary.json").read_text())
+    s = summary(out)
     events = [(e["robot"], e["event"]) for e in s["agent_events"]]
     assert (1, "killed") in events and (1, "lost") in events
-    same_kill = summary_of(tmp_path, "i")["fallback_ticks"]
+    same_kill = summary(tmp_path / "i")["fallback_ticks"]
     assert s["ticks"] == 80 and same_kill - 1 <= s["fallback_ticks"] <= same_kill
-    sc = scenario.load("paper_tuned", {"duration": 8.0})
+    sc = scenario_of(*args)
     bound = 2 * survivors_error(tmp_path / "i", sc, (0, 2))[40:].max() + 1e-4
     assert survivors_error(out, sc, (0, 2))[40:].max() < bound
-    from tests.test_viz import temporal
     texts = [str(v) for ch in temporal(out / "run.rrd")["/log"]
              for v in ch.to_record_batch().column("TextLog:text").to_pylist()]
     assert any("robot 1" in t and ("lost" in t or "killed" in t) for t in texts)
@@ -150,7 +132,8 @@ def test_killed_and_restarted_agent_rejoins_and_the_formation_recovers(tmp_path)
     in-process run with the same outage (restart at the tick the agent rejoined); the
     distributed run ends within 2x its formation error, plus 0.1 mm."""
     args = ["paper_tuned", "--duration", "14", "--kill", "1@2"]
-    _, s = distributed(tmp_path, "kr", *args, "--restart", "1@3", timeout=120)
+    distributed(tmp_path, "kr", *args, "--restart", "1@3", timeout=120)
+    s = summary(tmp_path / "kr")
     events = [(e["robot"], e["event"]) for e in s["agent_events"]]
     assert events[:3] == [(1, "killed"), (1, "lost"), (1, "restarted")] and (1, "joined") in events
     joined = next(e["t"] for e in s["agent_events"] if e["event"] == "joined")
@@ -172,7 +155,7 @@ def test_frozen_agent_is_detected_through_the_lease(tmp_path):
         finally:
             with contextlib.suppress(ProcessLookupError):  # the launcher may have reaped it
                 os.kill(pids["agent:2"], signal.SIGCONT)
-        s = json.loads((out / "summary.json").read_text())
+        s = summary(out)
         assert p.returncode == 0 and s["ticks"] == 80  # every tick was stepped
         assert (2, "lost") in [(e["robot"], e["event"]) for e in s["agent_events"]]
 
@@ -184,12 +167,13 @@ def test_realtime_keeps_the_wall_clock_with_the_paper_swarm(tmp_path):
     the run, how many misses it had being the machine's doing, replays bit for bit from its
     trace. No bound depends on how loaded the machine is."""
     from runtime import trace
-    csv, s = distributed(tmp_path, "rt", "--duration", "3", "--mode", "realtime")
+    csv = distributed(tmp_path, "rt", "--duration", "3", "--mode", "realtime")
+    s = summary(tmp_path / "rt")
     assert s["fallback_ticks"] == s["deadline_misses"] <= 30 * 3
     walls = trace.read(tmp_path / "rt").plant.columns["wall_ns"]
     assert len(walls) == 30 and ((walls - walls[0]) >= (np.arange(30) - 1) * 0.1e9).all()
     assert s["wall_time_s"] >= 2.9
-    code, _, err = run_to_end("--replay", tmp_path / "rt", "--out", tmp_path / "again", "--quiet", "--no-record")
+    code, err = launch_main("--replay", tmp_path / "rt", "--out", tmp_path / "again", "--quiet", "--no-record")
     assert code == 0, err
     assert (tmp_path / "again" / "metrics.csv").read_text() == csv
 
@@ -200,7 +184,7 @@ def test_realtime_with_an_impossible_swarm_counts_misses_and_falls_back(tmp_path
     single generation takes far longer (about 5 ms on this machine) than the 1 ms tick
     (--speed 100) on any machine, so every control misses its tick and
     every tick runs on the fallback."""
-    csv, s = distributed(tmp_path, "rt", "--duration", "2", "--mode", "realtime", "--particles", "20000",
-                         "--speed", "100")
+    distributed(tmp_path, "rt", "--duration", "2", "--mode", "realtime", "--particles", "20000", "--speed", "100")
+    s = summary(tmp_path / "rt")
     assert s["ticks"] == 20 and s["deadline_misses"] == 20 * 3 and s["fallback_ticks"] == s["deadline_misses"]
     assert s["wall_time_s"] >= 19 * 0.1 / 100  # the plant kept the (100x) wall clock, waiting for no one

@@ -9,16 +9,13 @@ from __future__ import annotations
 
 import json
 import re
-import subprocess
-import sys
 
 import numpy as np
 import pytest
 
-from experiments.netns import (EXACT, SMALL, THREE_HOSTS, HostRun, Lab, cut_and_rejoin, events, inprocess,
-                               namespaces_unavailable)
+from experiments.netns import THREE_HOSTS, HostRun, Lab, cut_and_rejoin, events, namespaces_unavailable
 from runtime import hosts
-from tests.proc_util import ROOT, metrics
+from tests.support import EXACT, SMALL, inprocess, launch_main, metrics, summary
 
 NO_NAMESPACES = namespaces_unavailable()
 needs_namespaces = pytest.mark.skipif(NO_NAMESPACES is not None, reason=f"hosts as namespaces: {NO_NAMESPACES}")
@@ -50,10 +47,8 @@ def plan_hosts(tmp_path, host_tables, *args):
         lines.append("[[host]]")
         lines += [f"{k} = {json.dumps(v)}" for k, v in t.items()]
     (tmp_path / "hosts.toml").write_text("\n".join(lines) + "\n")
-    p = subprocess.run([sys.executable, str(ROOT / "launch.py"), *args, "--plan-hosts", str(tmp_path / "hosts.toml"),
-                        "--run-id", "demo", "--out", str(tmp_path / "plan")], cwd=ROOT, capture_output=True,
-                       text=True, timeout=120)
-    return p.returncode, p.stderr, tmp_path / "plan"
+    code, err = launch_main(*args, "--plan-hosts", tmp_path / "hosts.toml", "--run-id", "demo", "--out", tmp_path / "plan")
+    return code, err, tmp_path / "plan"
 
 
 # ---------------------------------------------------------------- the hosts file and the plan
@@ -83,9 +78,8 @@ def test_a_bad_hosts_file_exits_2_naming_the_file_and_the_field(tmp_path):
     assert code == 2 and "hosts.toml: host[1].roles" in err and "agent:9" in err
     assert not plan.exists()
     (tmp_path / "hosts.toml").write_text("[[host]\n")
-    p = subprocess.run([sys.executable, str(ROOT / "launch.py"), "--plan-hosts", str(tmp_path / "hosts.toml"),
-                        "--run-id", "demo", "--out", str(plan)], cwd=ROOT, capture_output=True, text=True, timeout=60)
-    assert p.returncode == 2 and "not valid TOML" in p.stderr
+    code, err = launch_main("--plan-hosts", tmp_path / "hosts.toml", "--run-id", "demo", "--out", plan)
+    assert code == 2 and "not valid TOML" in err
 
 
 def script_roles(script_text):
@@ -156,10 +150,10 @@ def test_hosts_run_across_namespaces_equals_the_inprocess_run(tmp_path, labs):
         run.stop()
     assert status == {"a": 0, "b": 0, "c": 0}, run.logs()
     assert not any(lab.pids(lab.ns(h)) for h in placement)  # every role ended by itself
-    want = inprocess(tmp_path / "inprocess", *args)
-    assert (run.out / "metrics.csv").read_text() == (tmp_path / "inprocess" / "metrics.csv").read_text()
+    assert (run.out / "metrics.csv").read_text() == inprocess(tmp_path, "inprocess", *args)
     s = run.summary()
-    assert s["authenticated"] is True and s["agent_events"] == [] and s["messages"] == want["messages"]
+    assert s["authenticated"] is True and s["agent_events"] == []
+    assert s["messages"] == summary(tmp_path / "inprocess")["messages"]
     assert (run.out / "run.rrd").stat().st_size > 0  # the logger on host a recorded it
 
 
@@ -190,8 +184,8 @@ def test_hosts_real_link_cut_is_survived_and_reported(tmp_path, labs):
     assert [(r, e) for r, e, _ in ev] == [(2, "lost"), (2, "joined")], ev  # no other robot was lost
     lost, joined = ev[0][2], ev[-1][2]
     assert cut["rows_at_cut"] <= lost < joined < 600
-    baseline = inprocess(tmp_path / "same_outage", *args, "--kill", f"2@{lost / 10:g}",
-                         "--restart", f"2@{joined / 10:g}")
+    inprocess(tmp_path, "same_outage", *args, "--kill", f"2@{lost / 10:g}", "--restart", f"2@{joined / 10:g}")
+    baseline = summary(tmp_path / "same_outage")
     assert baseline["fallback_ticks"] <= s["fallback_ticks"] <= baseline["fallback_ticks"] + 10
     # The formation recovers after the rejoin as it does after the same outage in-process.
     # The run after an outage is chaotic (a tick's shift of the outage moves e_F over the
@@ -205,8 +199,6 @@ def test_hosts_real_link_cut_is_survived_and_reported(tmp_path, labs):
         assert e_F[-20:].mean() < e_F[0], folder
     # What the cut did is in the roles' traces (one folder here; across machines, copied
     # together): the run replays in-process, bit for bit.
-    replayed = subprocess.run([sys.executable, str(ROOT / "launch.py"), "--replay", str(run.out), "--out",
-                               str(tmp_path / "replayed"), "--quiet", "--no-record"], cwd=ROOT, capture_output=True,
-                              text=True, timeout=300)
-    assert replayed.returncode == 0, replayed.stderr
+    code, err = launch_main("--replay", run.out, "--out", tmp_path / "replayed", "--quiet", "--no-record")
+    assert code == 0, err
     assert (tmp_path / "replayed" / "metrics.csv").read_bytes() == (run.out / "metrics.csv").read_bytes()

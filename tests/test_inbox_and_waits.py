@@ -6,22 +6,16 @@ from __future__ import annotations
 
 import time
 
-import numpy as np
 import pytest
 import zenoh
 
 from broker_free_sim import scenario
 from broker_free_sim.faults import FaultModel, parse_faults
 from broker_free_sim.inbox import Inbox
-from broker_free_sim.messages import Best
 from broker_free_sim.timing import Timing
 from runtime.launcher import free_ports
 from runtime.transport import ALIVE, MESSAGE, ZenohBus, zenoh_config
-from tests.proc_util import wait_for
-
-
-def best(robot, tick, generation, seq, final=False):
-    return Best(robot, tick, generation, np.zeros(3), np.full(18, 0.01 * generation), 0.0, final, seq)
+from tests.support import best, wait_for
 
 
 # ---------------------------------------------------------------- the inbox
@@ -123,6 +117,9 @@ def test_a_wait_wakes_at_its_deadline_when_nothing_comes(two_buses):
     assert 0.3 <= waited < 5.0  # never before the deadline; bounded after it
 
 
+WAIT_S = 60.0  # a wait's deadline: one woken by what came ends before it, at any load
+
+
 def test_a_wait_wakes_when_a_peer_comes(two_buses):
     receiver, sender = two_buses
     receiver.subscribe("best/1")
@@ -130,9 +127,9 @@ def test_a_wait_wakes_when_a_peer_comes(two_buses):
     t0 = time.monotonic()
     sender.declare_alive("1")
     ev = None
-    while ev is None and time.monotonic() - t0 < 20:  # blocked on best/1, woken by the token
-        ev = receiver.get(20.0, block_on="best/1")
-    assert ev == (ALIVE, "1", True) and time.monotonic() - t0 < 10.0
+    while ev is None and time.monotonic() - t0 < WAIT_S:  # blocked on best/1, woken by the token
+        ev = receiver.get(WAIT_S, block_on="best/1")
+    assert ev == (ALIVE, "1", True) and time.monotonic() - t0 < WAIT_S  # before the wait's deadline
 
 
 def test_a_wait_blocks_on_the_preferred_channel(two_buses):
@@ -151,7 +148,7 @@ def test_a_wait_blocks_on_the_preferred_channel(two_buses):
         assert receiver.get(0) == (MESSAGE, "best/1", b"one")  # it waited in best/1's channel
         threading.Timer(0.2, pub.put, args=(b"two",)).start()
         t0 = time.monotonic()
-        assert receiver.get(10.0, block_on="best/1") == (MESSAGE, "best/1", b"two")
-        assert time.monotonic() - t0 < 5.0
+        assert receiver.get(WAIT_S, block_on="best/1") == (MESSAGE, "best/1", b"two")
+        assert time.monotonic() - t0 < WAIT_S  # woken by the sample, before the wait's deadline
     finally:
         pub.undeclare()

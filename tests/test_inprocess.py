@@ -2,7 +2,6 @@
 communication does to a converging formation."""
 
 import csv
-import json
 import signal
 
 import numpy as np
@@ -10,21 +9,21 @@ import numpy as np
 import launch
 from broker_free_sim import scenario
 from runtime.inprocess import run_inprocess
-from tests.proc_util import launch as launch_process, wait_for
+from tests.support import SMALL, launch as launch_process, overrides, summary, ticks_written, wait_for
 
 SUMMARY_KEYS = {"scenario", "seed", "runtime", "mode", "robots", "ticks", "duration_s", "wall_time_s",
                 "real_time_factor", "step_time_ms", "tracking_error", "formation_error"}
-SMALL = {"duration": 2.0, "swarm.particles": 30, "swarm.generations": 20}
+SHORT = overrides("--duration", "2", *SMALL)
 
 
 def run(tmp_path, name, path=None, **ov):
     out = tmp_path / name
-    return run_inprocess(scenario.load(path, {**SMALL, **ov}), out, quiet=True, plots=False), out
+    return run_inprocess(scenario.load(path, {**SHORT, **ov}), out, quiet=True, plots=False), out
 
 
 def test_run_writes_summary_and_one_csv_row_per_tick(tmp_path):
-    summary, out = run(tmp_path, "a")
-    saved = json.loads((out / "summary.json").read_text())
+    _, out = run(tmp_path, "a")
+    saved = summary(out)
     assert SUMMARY_KEYS <= saved.keys() and saved["runtime"] == "inprocess" and saved["ticks"] == 20
     assert set(saved["tracking_error"]) == {"initial", "max", "mean_last_half", "final"}
     assert set(saved["step_time_ms"]) == {"median", "p95"}
@@ -53,22 +52,22 @@ def test_launch_cli_runs_the_same_as_the_api_and_prints_its_summary(tmp_path, ca
     assert launch.main(["--inprocess", "--duration", "2", "--particles", "30", "--generations", "20",
                         "--no-record", "--out", str(out)]) == 0
     printed = capsys.readouterr().out
-    summary, api = run(tmp_path, "api")
+    result, api = run(tmp_path, "api")
     assert (out / "metrics.csv").read_text() == (api / "metrics.csv").read_text()
-    assert f"{summary['formation_error']['mean_last_half']:.4g}" in printed and str(out) in printed
+    assert f"{result['formation_error']['mean_last_half']:.4g}" in printed and str(out) in printed
 
 
 def test_ring_scenario_runs_with_named_pattern(tmp_path):
-    summary, _ = run(tmp_path, "ring", **{"robots.count": 5, "formation.pattern": "polygon", "graph.kind": "ring"})
-    assert summary["robots"] == 5 and summary["ticks"] == 20
-    assert summary["messages"]["sent"] == 5 * 20 * 21 and len(summary["messages"]["links"]) == 10
+    result, _ = run(tmp_path, "ring", **{"robots.count": 5, "formation.pattern": "polygon", "graph.kind": "ring"})
+    assert result["robots"] == 5 and result["ticks"] == 20
+    assert result["messages"]["sent"] == 5 * 20 * 21 and len(result["messages"]["links"]) == 10
 
 
 def test_paper_scenario_gives_its_pinned_figures(tmp_path):
     """Paper section 3.4, full swarm, 60 s, seed 0: the deterministic figures of this
     implementation (e_F falls from 0.2121 m). A change to the method moves them."""
-    summary, _ = run(tmp_path, "paper", duration=60.0, **{"swarm.particles": 100, "swarm.generations": 100})
-    te, fe = summary["tracking_error"], summary["formation_error"]
+    result, _ = run(tmp_path, "paper", duration=60.0, **{"swarm.particles": 100, "swarm.generations": 100})
+    te, fe = result["tracking_error"], result["formation_error"]
     assert abs(fe["initial"] - 0.21213203435596428) < 1e-15
     for got, pinned in ((te["mean_last_half"], 0.0073722679955747624), (fe["mean_last_half"], 0.026569464401258434),
                         (fe["final"], 0.022357547172671976), (te["max"], 0.02717137688411931)):
@@ -99,8 +98,7 @@ def test_ctrl_c_stops_an_inprocess_run_and_keeps_its_completed_ticks(tmp_path):
     out = tmp_path / "run"
     p = launch_process("--inprocess", "--duration", "600", "--quiet", "--out", out)
     try:
-        assert wait_for(lambda: (out / "metrics.csv").exists() and len((out / "metrics.csv").read_text().splitlines()) > 5,
-                        60), "no tick was completed"
+        assert wait_for(lambda: ticks_written(out) >= 5, 60), "no tick was completed"
         p.send_signal(signal.SIGINT)
         _, err = p.communicate(timeout=30)
     finally:
@@ -108,8 +106,7 @@ def test_ctrl_c_stops_an_inprocess_run_and_keeps_its_completed_ticks(tmp_path):
             p.kill()
             p.communicate()
     assert p.returncode == 130 and "SIGINT" in err
-    summary = json.loads((out / "summary.json").read_text())
     rows = (out / "metrics.csv").read_text().splitlines()
-    assert 5 <= summary["ticks"] == len(rows) - 1 < 6000
+    assert 5 <= summary(out)["ticks"] == len(rows) - 1 < 6000
     from rerun.chunk import RrdReader
     assert len(RrdReader(out / "run.rrd").store()) > 0  # the recording was closed with its footer

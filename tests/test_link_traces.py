@@ -6,7 +6,6 @@ from __future__ import annotations
 
 import collections
 import itertools
-import json
 
 import numpy as np
 import pytest
@@ -19,7 +18,7 @@ from broker_free_sim.link_schedule import read_schedule
 from broker_free_sim.messages import Best
 from broker_free_sim.scenario import ScenarioError
 from broker_free_sim.timing import Link, Timing
-from tests.test_distributed import EXACT, SMALL, inprocess, run_to_end
+from tests.support import EXACT, SMALL, distributed, inprocess, run_to_end, summary
 
 MS = 1_000_000  # ns
 FIELD = "network.faults.bandwidth_trace"
@@ -298,12 +297,10 @@ def test_a_traced_run_changes_the_run_and_the_distributed_run_equals_the_inproce
     extra = run_args(tmp_path, option)
     traced = inprocess(tmp_path, "i", *TRACE_ARGS, *extra)
     assert traced != plain_run
-    messages = json.loads((tmp_path / "i" / "summary.json").read_text())["messages"]
+    messages = summary(tmp_path / "i")["messages"]
     if option == "schedule":  # 0->1 loses all 21 bests a tick from 0.6 s on: ticks 6-9
         assert messages["links"]["0->1"]["dropped"] == 4 * 21 and messages["dropped"] == 4 * 21
     else:  # a best sent between two opportunities waits for the next: a round or more late
         assert messages["missed"] > 0 and messages["dropped"] == 0
-    code, _, err = run_to_end(*TRACE_ARGS, *extra, "--quiet", "--no-record", "--out", tmp_path / "d")
-    assert code == 0, err
-    assert (tmp_path / "d" / "metrics.csv").read_text() == traced
-    assert json.loads((tmp_path / "d" / "summary.json").read_text())["messages"] == messages
+    assert distributed(tmp_path, "d", *TRACE_ARGS, *extra) == traced
+    assert summary(tmp_path / "d")["messages"] == messages

@@ -4,7 +4,6 @@ from a folder that is not the clone's (the scenarios ship inside the package).""
 
 from __future__ import annotations
 
-import json
 import shutil
 import subprocess
 import sys
@@ -13,6 +12,7 @@ from pathlib import Path
 import pytest
 
 from formation_mpc import __version__, main
+from tests.support import summary
 
 COMMANDS = list(main.COMMANDS)
 TINY = ["--duration", "1", "--particles", "10", "--generations", "5"]
@@ -82,8 +82,8 @@ def test_a_bad_value_exits_2_naming_it(argv, named, capsys, tmp_path, monkeypatc
 def test_run_finds_a_shipped_scenario_from_any_folder(tmp_path, monkeypatch, capsys):
     monkeypatch.chdir(tmp_path)
     assert main.main(["run", "swap", "--inprocess", "--no-record", "--quiet", *TINY, "--out", "out"]) == 0
-    summary = json.loads((tmp_path / "out" / "summary.json").read_text())
-    assert summary["scenario"] == "swap" and summary["robots"] == 4 and summary["ticks"] == 10
+    s = summary(tmp_path / "out")
+    assert s["scenario"] == "swap" and s["robots"] == 4 and s["ticks"] == 10
 
 
 def test_plan_hosts_writes_a_start_script_that_calls_the_installed_module(tmp_path, monkeypatch, capsys):

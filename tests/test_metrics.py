@@ -3,7 +3,6 @@ exchange period, by hand and in both runtimes."""
 
 from __future__ import annotations
 
-import json
 import math
 
 import numpy as np
@@ -13,7 +12,7 @@ from broker_free_sim import scenario
 from broker_free_sim.messages import Control
 from broker_free_sim.plant import Plant
 from runtime.inprocess import run_inprocess
-from tests.test_distributed import EXACT, inprocess, run_to_end
+from tests.support import EXACT, distributed, inprocess, summary
 
 HAND = {"name": "hand", "duration": 0.3, "dt": 0.1,
         "robots": {"count": 2, "initial_poses": [[0.0, 0.5, 0.0], [0.0, -0.5, 0.0]]},
@@ -48,14 +47,14 @@ def test_closed_loop_cost_and_prediction_error_by_hand():
 
 def test_metrics_csv_and_summary_carry_the_new_metrics(tmp_path):
     sc = scenario.load(None, {"duration": 1.0, "swarm.particles": 10, "swarm.generations": 5})
-    summary = run_inprocess(sc, tmp_path, quiet=True, plots=False)
+    result = run_inprocess(sc, tmp_path, quiet=True, plots=False)
     cols = np.genfromtxt(tmp_path / "metrics.csv", delimiter=",", names=True)
     assert cols.dtype.names[:6] == ("tick", "t", "e_T", "e_F", "closed_loop_cost", "prediction_error")
     cost, err = cols["closed_loop_cost"], cols["prediction_error"]
-    assert summary["closed_loop_cost"] == {"initial": cost[0], "max": cost.max(), "mean_last_half": cost[5:].mean(),
-                                          "final": cost[-1]}
-    assert summary["prediction_error"]["mean_last_half"] == err[5:].mean()
-    assert set(summary["prediction_error"]["links"]) == {f"{i}->{j}" for j in range(3) for i in range(3) if i != j}
+    assert result["closed_loop_cost"] == {"initial": cost[0], "max": cost.max(), "mean_last_half": cost[5:].mean(),
+                                         "final": cost[-1]}
+    assert result["prediction_error"]["mean_last_half"] == err[5:].mean()
+    assert set(result["prediction_error"]["links"]) == {f"{i}->{j}" for j in range(3) for i in range(3) if i != j}
 
 
 def test_under_total_loss_the_prediction_error_of_the_second_half_is_none(tmp_path):
@@ -63,10 +62,10 @@ def test_under_total_loss_the_prediction_error_of_the_second_half_is_none(tmp_pa
     second half, so no mean of it is reported (not the mean over the first second)."""
     sc = scenario.load(None, {"duration": 3.0, "swarm.particles": 10, "swarm.generations": 5,
                               "network.faults.drop": 1.0})
-    summary = run_inprocess(sc, tmp_path, quiet=True, plots=False)
+    result = run_inprocess(sc, tmp_path, quiet=True, plots=False)
     err = np.genfromtxt(tmp_path / "metrics.csv", delimiter=",", names=True)["prediction_error"]
     assert not np.isnan(err[:5]).any() and np.isnan(err[15:]).all()
-    assert summary["prediction_error"]["mean_last_half"] is None and summary["prediction_error"]["initial"] == err[0]
+    assert result["prediction_error"]["mean_last_half"] is None and result["prediction_error"]["initial"] == err[0]
 
 
 @pytest.mark.parametrize("k, rounds", [(1, 21), (5, 5), (20, 2), (7, 4)])
@@ -74,20 +73,17 @@ def test_the_exchange_period_sets_the_rounds_per_step(tmp_path, k, rounds):
     """G = 20: bests at generation 0, every K-th, and the last."""
     sc = scenario.load(None, {"duration": 0.5, "swarm.particles": 10, "swarm.generations": 20,
                               "swarm.exchange_every": k})
-    summary = run_inprocess(sc, tmp_path, quiet=True, plots=False)
-    assert summary["messages"]["sent"] == 3 * 5 * rounds and summary["exchange_every"] == k
-    assert summary["messages"]["missed"] == 0  # every round but the last waited for all
+    result = run_inprocess(sc, tmp_path, quiet=True, plots=False)
+    assert result["messages"]["sent"] == 3 * 5 * rounds and result["exchange_every"] == k
+    assert result["messages"]["missed"] == 0  # every round but the last waited for all
 
 
 def test_distributed_run_with_an_exchange_period_equals_inprocess(tmp_path):
     args = ["paper_tuned", "--duration", "2", "--particles", "30", "--generations", "30", "--exchange-every", "10",
             *EXACT]
-    code, _, err = run_to_end(*args, "--quiet", "--no-record", "--out", tmp_path / "d")
-    assert code == 0, err
-    assert (tmp_path / "d" / "metrics.csv").read_text() == inprocess(tmp_path, "i", *args)
-    d = json.loads((tmp_path / "d" / "summary.json").read_text())
-    assert d["messages"]["sent"] == 3 * 20 * 4 and d["messages"] == json.loads((tmp_path / "i" / "summary.json")
-                                                                             .read_text())["messages"]
+    assert distributed(tmp_path, "d", *args) == inprocess(tmp_path, "i", *args)
+    d = summary(tmp_path / "d")
+    assert d["messages"]["sent"] == 3 * 20 * 4 and d["messages"] == summary(tmp_path / "i")["messages"]
 
 
 def prediction_error(tmp_path, name, **ov) -> float:

@@ -4,18 +4,7 @@ import numpy as np
 import pytest
 
 from broker_free_sim.model import rollout, shift_plan, sincos_increment, step, wrap_angle
-
-
-def hand_rollout(pose, plan, dt):
-    """eq. 4 step by step, the way the paper writes it."""
-    h = len(plan) // 2
-    x, y, th = pose
-    states = [(x, y, th)]
-    for k in range(h):
-        v, w = plan[k], plan[h + k]
-        x, y, th = x + dt * math.cos(th) * v, y + dt * math.sin(th) * v, th + dt * w
-        states.append((x, y, th))
-    return np.array(states)
+from tests.support import hand_rollout
 
 
 def test_rollout_matches_step_by_step_loop():

@@ -11,6 +11,7 @@ from broker_free_sim import scenario
 from broker_free_sim.messages import Control
 from broker_free_sim.metrics import formation_metrics
 from broker_free_sim.plant import Plant
+from tests.support import EXACT, SMALL, distributed, inprocess, summary
 
 
 def control(j, tick, v, omega, n=18):
@@ -78,15 +79,11 @@ def test_the_metrics_and_the_bodies_use_the_truth():
 
 
 def test_distributed_runs_equal_inprocess_with_every_disturbance_on(tmp_path):
-    from tests.test_distributed import EXACT, SMALL, inprocess, run_to_end
     args = ["paper_tuned", "--duration", "2", *SMALL, *EXACT, "--process-noise", "0.001", "0.002",
             "--measurement-noise", "0.003", "0.003", "--mismatch", "0.1", "--rate-limit", "0.5", "1.0",
             "--input-delay", "1"]
-    code, _, err = run_to_end(*args, "--quiet", "--no-record", "--out", tmp_path / "d")
-    assert code == 0, err
-    assert (tmp_path / "d" / "metrics.csv").read_text() == inprocess(tmp_path, "i", *args)
-    import json
-    d, i = (json.loads((tmp_path / n / "summary.json").read_text()) for n in ("d", "i"))
+    assert distributed(tmp_path, "d", *args) == inprocess(tmp_path, "i", *args)
+    d, i = summary(tmp_path / "d"), summary(tmp_path / "i")
     assert d["plant"] == i["plant"] and d["plant"]["input_delay"] == 1
 
 

@@ -30,6 +30,7 @@ from broker_free_sim.timing import Link, Timing
 from broker_free_sim.validation import LIMITS, ScenarioError
 from runtime import cli
 from runtime.inprocess import central_faults, run_inprocess
+from tests.support import summary
 
 PAPER_RAW = scenario.read_tables(None)
 
@@ -287,7 +288,7 @@ def check_tiny_run(sc, out) -> None:
     result = run_inprocess(sc, out, quiet=True, plots=False)
     rows = (out / "metrics.csv").read_text().splitlines()
     assert len(rows) - 1 == result["ticks"] == sc.ticks
-    assert json.loads((out / "summary.json").read_text())["robots"] == sc.robots
+    assert summary(out)["robots"] == sc.robots
     again = scenario.from_dict(json.loads((out / "scenario.json").read_text()))  # the run's tables rebuild it
     assert again.robots == sc.robots and again.ticks == sc.ticks
 
@@ -380,7 +381,7 @@ def test_flags_exit_2_naming_field_and_flag_or_run(tmp_path_factory, capsys, fla
             assert "error:" in err and "Traceback" not in err
     else:
         ticks = len((out / "metrics.csv").read_text().splitlines()) - 1
-        assert ticks == json.loads((out / "summary.json").read_text())["ticks"] == 3
+        assert ticks == summary(out)["ticks"] == 3
 
 
 @st.composite

@@ -16,36 +16,42 @@ import pyarrow.ipc as ipc
 import pytest
 
 from runtime import trace as trace_mod
-from tests.test_distributed import SMALL, run_to_end
+from tests.support import EXACT, SMALL, distributed, inprocess, launch_main, summary
 
 FAULTS = ["--delay", "2", "--drop", "0.2"]
 
 
 def real_run(tmp_path, name, *args, timeout=120):
-    out = tmp_path / name
-    code, _, err = run_to_end(*args, "--quiet", "--no-record", "--out", out, timeout=timeout)
-    assert code == 0, err
-    return out
+    """A distributed run that ended with status 0: its folder."""
+    distributed(tmp_path, name, *args, timeout=timeout)
+    return tmp_path / name
 
 
 def replay(run_dir, out, *extra):
-    return run_to_end("--replay", run_dir, "--out", out, "--quiet", "--no-record", *extra)
+    """launch.py --replay, in this process (the replay is in-process): (status, stderr)."""
+    return launch_main("--replay", run_dir, "--out", out, "--quiet", "--no-record", *extra)
 
 
 def assert_replays(tmp_path, run_dir):
-    code, _, err = replay(run_dir, tmp_path / "replayed")
+    code, err = replay(run_dir, tmp_path / "replayed")
     assert code == 0, err
     assert (tmp_path / "replayed" / "metrics.csv").read_bytes() == (run_dir / "metrics.csv").read_bytes()
-    s = json.loads((tmp_path / "replayed" / "summary.json").read_text())
+    s = summary(tmp_path / "replayed")
     assert s["runtime"] == "replay" and s["replay"]["identical"] is True and s["replay"]["complete"] is True
     return s
 
 
-def test_an_async_run_with_drops_and_delay_replays_bit_for_bit(tmp_path):
-    out = real_run(tmp_path, "async", "--mode", "async", "--duration", "2", *SMALL, *FAULTS)
-    t = trace_mod.read(out)
+@pytest.fixture(scope="module")
+def traced(tmp_path_factory):
+    """One async run with drops and delay: replayed as it is, and tampered with in copies."""
+    tmp = tmp_path_factory.mktemp("traced")
+    return real_run(tmp, "run", "--mode", "async", "--duration", "2", *SMALL, *FAULTS)
+
+
+def test_an_async_run_with_drops_and_delay_replays_bit_for_bit(traced, tmp_path):
+    t = trace_mod.read(traced)
     assert t.complete and t.plant.rows == 20 and sorted(t.lives) == [0, 1, 2]
-    assert assert_replays(tmp_path, out)["ticks"] == 20
+    assert assert_replays(tmp_path, traced)["ticks"] == 20
 
 
 def test_a_realtime_run_with_a_kill_and_a_restart_replays_bit_for_bit(tmp_path):
@@ -63,13 +69,6 @@ def test_a_realtime_run_with_a_kill_and_a_restart_replays_bit_for_bit(tmp_path):
 def test_dmpc_in_async_replays_bit_for_bit(tmp_path):
     out = real_run(tmp_path, "dmpc", "--controller", "dmpc", "--mode", "async", "--duration", "1.5", *FAULTS)
     assert_replays(tmp_path, out)
-
-
-@pytest.fixture(scope="module")
-def traced(tmp_path_factory):
-    """One async run to tamper with, in copies."""
-    tmp = tmp_path_factory.mktemp("traced")
-    return real_run(tmp, "run", "--mode", "async", "--duration", "1", *SMALL, *FAULTS)
 
 
 def copy_of(run_dir, tmp_path):
@@ -95,7 +94,7 @@ def test_a_trace_for_another_scenario_is_refused_naming_it(traced, tmp_path):
     sc = json.loads((run / "scenario.json").read_text())
     sc["seed"] = 7
     (run / "scenario.json").write_text(json.dumps(sc))
-    code, _, err = replay(run, tmp_path / "r")
+    code, err = replay(run, tmp_path / "r")
     assert code == 2
     assert "plant.arrows" in err and "another scenario" in err
 
@@ -107,19 +106,19 @@ def test_a_record_that_does_not_fit_is_an_error_naming_it(traced, tmp_path):
     row = next(i for i in range(len(columns["tick"])) if columns["tick"][i] < 5 and (columns["from_tick"][i] >= 0).any())
     tick = columns["tick"][row]
     rewrite(stream, "from_tick", row, lambda old: [9 if t >= 0 else t for t in old])  # a best of tick 9: not yet
-    code, _, err = replay(run, tmp_path / "r")
+    code, err = replay(run, tmp_path / "r")
     assert code == 2
     assert f"agent-2-0.arrows row {row} (tick {tick}," in err and "(9," in err and "not published" in err
 
     rewrite(stream, "from_round", row, lambda old: [999] * len(old))  # no such round
-    code, _, err = replay(run, tmp_path / "r2")
+    code, err = replay(run, tmp_path / "r2")
     assert code == 2 and f"agent-2-0.arrows row {row}" in err and "from_round outside" in err
 
 
 def test_a_best_the_replay_does_not_reproduce_stops_it_naming_robot_tick_and_round(traced, tmp_path):
     run = copy_of(traced, tmp_path)
     rewrite(run / "trace" / "agent-1-0.arrows", "best", 3, lambda old: old + 1)
-    code, _, err = replay(run, tmp_path / "r")
+    code, err = replay(run, tmp_path / "r")
     assert code == 1
     assert "robot 1, tick 0, round 3" in err and "differs" in err
 
@@ -132,9 +131,9 @@ def test_a_trace_cut_short_replays_its_complete_ticks_and_says_so(traced, tmp_pa
     plant.write_bytes(data[:len(data) * 2 // 3])  # a run killed mid-write
     cut = trace_mod.read_stream(plant)
     assert not cut.complete and 0 < cut.rows < whole
-    code, _, err = replay(run, tmp_path / "r")
+    code, err = replay(run, tmp_path / "r")
     assert code == 0, err
-    s = json.loads((tmp_path / "r" / "summary.json").read_text())
+    s = summary(tmp_path / "r")
     assert s["replay"]["complete"] is False and s["replay"]["ticks"] == cut.rows
     assert s["replay"]["identical"] is True  # the real run's first rows, byte for byte
     real_rows = (run / "metrics.csv").read_text().splitlines()
@@ -142,12 +141,12 @@ def test_a_trace_cut_short_replays_its_complete_ticks_and_says_so(traced, tmp_pa
 
 
 def test_replay_refuses_scenario_flags(traced, tmp_path):
-    code, _, err = replay(traced, tmp_path / "r", "--drop", "0.5")
+    code, err = replay(traced, tmp_path / "r", "--drop", "0.5")
     assert code == 2 and "--drop" in err
 
 
 def test_a_run_folder_without_a_trace_is_an_error(tmp_path):
-    code, _, err = run_to_end("--replay", tmp_path, "--quiet")
+    code, err = launch_main("--replay", tmp_path, "--quiet")
     assert code == 2 and "scenario.json" in err
 
 
@@ -159,13 +158,10 @@ def test_a_recorded_network_gives_equal_runs_in_both_runtimes_and_its_ages(trace
     runtimes; with the same controller its plans are exactly as old, in ticks, as the
     recorded run's were; and it is not the run without the recorded network."""
     from runtime.trace_stats import link_series
-    from tests.test_distributed import EXACT, inprocess
-    args = ["--duration", "1", *SMALL, "--link-trace", traced]
+    args = ["--duration", "2", *SMALL, "--link-trace", traced]  # as long as the recorded run
     csv = inprocess(tmp_path, "i", *args)
-    code, _, err = run_to_end(*args, *EXACT, "--quiet", "--no-record", "--out", tmp_path / "d")
-    assert code == 0, err
-    assert (tmp_path / "d" / "metrics.csv").read_text() == csv
-    assert csv != inprocess(tmp_path, "plain", "--duration", "1", *SMALL)
+    assert distributed(tmp_path, "d", *args, *EXACT) == csv
+    assert csv != inprocess(tmp_path, "plain", "--duration", "2", *SMALL)
     recorded = link_series(trace_mod.read(traced), 20)
     replayed = link_series(trace_mod.read(tmp_path / "d"), 20)
     for link, rec in recorded.items():
@@ -177,12 +173,12 @@ def test_a_recorded_network_gives_equal_runs_in_both_runtimes_and_its_ages(trace
 
 
 def test_a_recorded_network_that_lacks_a_link_or_a_sync_mode_is_refused(traced, tmp_path):
-    code, _, err = run_to_end("scenarios/ring5.toml", "--inprocess", "--duration", "1", "--link-trace", traced,
-                              "--quiet", "--no-record", "--out", tmp_path / "ring")
+    code, err = launch_main("scenarios/ring5.toml", "--inprocess", "--duration", "1", "--link-trace", traced,
+                            "--quiet", "--no-record", "--out", tmp_path / "ring")
     assert code == 2 and "not in the recorded run" in err
-    code, _, err = run_to_end("--mode", "async", "--duration", "1", "--link-trace", traced, "--quiet", "--no-record",
-                              "--out", tmp_path / "async")
+    code, err = launch_main("--mode", "async", "--duration", "1", "--link-trace", traced, "--quiet", "--no-record",
+                            "--out", tmp_path / "async")
     assert code == 2 and "network.link_trace" in err and "sync" in err
-    code, _, err = run_to_end("--inprocess", "--duration", "1", "--link-trace", tmp_path, "--quiet", "--no-record",
-                              "--out", tmp_path / "none")
+    code, err = launch_main("--inprocess", "--duration", "1", "--link-trace", tmp_path, "--quiet", "--no-record",
+                            "--out", tmp_path / "none")
     assert code == 2 and "network.link_trace" in err and "trace/plant.arrows" in err

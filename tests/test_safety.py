@@ -14,7 +14,7 @@ from broker_free_sim import scenario
 from broker_free_sim.cost import swarm_cost
 from broker_free_sim.safety import Safety, SafetyMeter, clearances, constant_velocity, sensed_states, sensing_tracks
 from broker_free_sim.validation import ScenarioError
-from tests.numeric import central_difference
+from tests.support import EXACT, SMALL, central_difference, distributed, inprocess, summary
 
 
 def straight_plan(v: float, steps: int) -> np.ndarray:
@@ -112,11 +112,11 @@ def test_safety_metrics_on_constructed_contacts():
     assert len(meter.onsets_now) == 0
     meter.measure(3, 0.3, far)
     meter.measure(4, 0.4, close)  # a new contact after they parted
-    summary = meter.summary(0.1)
-    assert summary["collisions"] == 4 and summary["ticks_below"] == 3 and summary["time_below_s"] == pytest.approx(0.3)
-    assert summary["min_separation"] == pytest.approx(0.15) and summary["min_clearance"] == pytest.approx(-0.05)
-    assert summary["contacts"][:2] == [{"tick": 1, "t": 0.1, "robots": [2], "obstacle": 0},
-                                       {"tick": 1, "t": 0.1, "robots": [0, 1]}]
+    result = meter.summary(0.1)
+    assert result["collisions"] == 4 and result["ticks_below"] == 3 and result["time_below_s"] == pytest.approx(0.3)
+    assert result["min_separation"] == pytest.approx(0.15) and result["min_clearance"] == pytest.approx(-0.05)
+    assert result["contacts"][:2] == [{"tick": 1, "t": 0.1, "robots": [2], "obstacle": 0},
+                                      {"tick": 1, "t": 0.1, "robots": [0, 1]}]
 
 
 def test_clearance_to_a_segment_and_sensing_at_constant_velocity():
@@ -190,14 +190,10 @@ def test_the_scenario_collides_without_avoidance_and_stays_clear_with_it(tmp_pat
 def test_distributed_runs_equal_inprocess_with_bodies_obstacles_and_sensing(tmp_path):
     """swap on a ring graph (each robot shares plans with two, senses the third within 2.5
     m) around an obstacle at the centre, small swarm: the robots meet within the 3 s."""
-    from tests.test_distributed import EXACT, SMALL, inprocess, run_to_end
     toml = tmp_path / "swap_ring.toml"
     toml.write_text('base = "swap"\nname = "swap_ring"\n[graph]\nkind = "ring"\n[safety]\nsense_radius = 2.5\n'
                     '[[obstacles]]\ncenter = [0.0, 0.0]\nradius = 0.1\n')
     args = [toml, "--duration", "3", *SMALL, *EXACT]
-    code, _, err = run_to_end(*args, "--quiet", "--no-record", "--out", tmp_path / "d")
-    assert code == 0, err
-    assert (tmp_path / "d" / "metrics.csv").read_text() == inprocess(tmp_path, "i", *args)
-    import json
-    d, i = (json.loads((tmp_path / n / "summary.json").read_text()) for n in ("d", "i"))
+    assert distributed(tmp_path, "d", *args) == inprocess(tmp_path, "i", *args)
+    d, i = summary(tmp_path / "d"), summary(tmp_path / "i")
     assert d["safety"] == i["safety"] and d["safety"]["min_clearance"] < 0.3  # the obstacle was close

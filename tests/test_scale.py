@@ -9,9 +9,7 @@ import subprocess
 
 from broker_free_sim.formation import graph_neighbours, pattern_offsets
 from runtime import topology
-from tests.proc_util import launch, pid_alive
-
-EXACT = ["--exchange-timeout", "30", "--control-timeout", "60"]  # a stall on 2 loaded cores is no miss
+from tests.support import EXACT, inprocess, launch, pid_alive, summary
 
 
 def test_links_follow_the_graph_each_made_once_by_the_later_role():
@@ -42,7 +40,7 @@ def test_48_robots_start_link_along_the_ring_and_match_inprocess(tmp_path):
     neighbours (145 links where a full mesh had 1,225), starts within the default ready
     timeout, authenticated, and gives the in-process run bit for bit."""
     args = ["--robots", "48", "--graph", "ring", "--formation", "polygon", "--duration", "1",
-            "--particles", "10", "--generations", "5", *EXACT]
+            "--particles", "10", "--generations", "5", *EXACT, "--control-timeout", "60"]  # 48 on 2 cores: no miss
     out = tmp_path / "d"
     p = launch(*args, "--quiet", "--out", out)
     links_seen = []
@@ -64,15 +62,12 @@ def test_48_robots_start_link_along_the_ring_and_match_inprocess(tmp_path):
             p.kill()
             p.communicate()
     assert p.returncode == 0, err
-    i = tmp_path / "i"
-    q = launch(*args, "--inprocess", "--quiet", "--no-record", "--out", i)
-    assert q.wait(timeout=300) == 0
-    assert (out / "metrics.csv").read_text() == (i / "metrics.csv").read_text()
-    summary = json.loads((out / "summary.json").read_text())
-    assert summary["authenticated"] is True and summary["fallback_ticks"] == 0
-    assert summary["links"]["total"] == 3 * 48 + 1
-    assert summary["links"]["per_role"]["agent:7"] == 4 and summary["links"]["per_role"]["plant"] == 49
-    shares = summary["own_share_mb"]
+    assert (out / "metrics.csv").read_text() == inprocess(tmp_path, "i", *args)
+    s = summary(out)
+    assert s["authenticated"] is True and s["fallback_ticks"] == 0
+    assert s["links"]["total"] == 3 * 48 + 1
+    assert s["links"]["per_role"]["agent:7"] == 4 and s["links"]["per_role"]["plant"] == 49
+    shares = s["own_share_mb"]
     assert all(0 < shares[f"agent:{j}"]["uss"] <= shares[f"agent:{j}"]["pss"] for j in range(48))
     if links_seen and links_seen[-1] is not None:
         assert max(links_seen) == 3 * 48 + 1  # no link beyond the graph's

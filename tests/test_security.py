@@ -14,11 +14,11 @@ import numpy as np
 import pytest
 import zenoh
 
-from broker_free_sim import codec, scenario
+from broker_free_sim import codec
 from broker_free_sim.messages import Best, Control, State
 from runtime import certificates
-from tests.proc_util import finish, make_credentials, peer_config, pid_alive, read_pids, start_roles, wait_for
-from tests.test_distributed import EXACT, SMALL, inprocess, running, ticks_written
+from tests.support import (EXACT, SMALL, finish, inprocess, make_credentials, peer_config, run_to_end, running,
+                           start_roles, summary, wait_for)
 
 SECRET_MARKERS = (b"PRIVATE KEY", b"LS0tLS1CRUdJTi")  # a PEM key, and base64 of '-----BEGIN' (the config's form)
 
@@ -105,14 +105,13 @@ def test_no_secret_in_argv_environment_or_outputs(tmp_path):
     assert {f.name for f in files} >= {"run.rrd", "metrics.csv", "summary.json", "processes.json", "scenario.json"}
     for f in files:
         assert not any(m in f.read_bytes() for m in SECRET_MARKERS), f.name
-    assert json.loads((out / "summary.json").read_text())["authenticated"] is True
+    assert summary(out)["authenticated"] is True
 
 
 def test_insecure_runs_warn_and_say_so(tmp_path):
-    from tests.test_distributed import run_to_end
     code, _, err = run_to_end("--duration", "0.5", *SMALL, "--insecure", "--quiet", "--no-record", "--out", tmp_path / "x")
     assert code == 0 and "warning: --insecure" in err
-    s = json.loads((tmp_path / "x" / "summary.json").read_text())
+    s = summary(tmp_path / "x")
     assert s["authenticated"] is False
     assert all(e.startswith("tcp/") for e in json.loads((tmp_path / "x" / "processes.json").read_text())["endpoints"].values())
 
@@ -124,7 +123,6 @@ def creds(tmp_path):
 
 @pytest.mark.parametrize("problem", ["missing", "loose_mode", "other_role", "other_run", "not_json", "tcp_endpoint"])
 def test_a_role_with_unusable_credentials_exits_2_saying_why(tmp_path, creds, problem):
-    from tests.test_distributed import run_to_end
     flag = ["--credentials", creds / "agent-0.json"]
     listen = "tls/127.0.0.1:0"
     run_id = "r1"

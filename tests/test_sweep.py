@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 
 from experiments import sweep
+from tests.support import summary
 
 TINY = ["--seeds", "0", "1", "2", "--duration", "1", "--particles", "10", "--generations", "5", "--jobs", "2"]
 GRID = ["--grid", "drop=0,0.5", "--grid", "exchange-every=1,5"]
@@ -36,8 +37,7 @@ def test_tiny_sweep_runs_every_cell_and_seed(tiny_sweep):
     assert [(float(r["drop"]), int(r["exchange-every"]), int(r["seed"])) for r in runs] == [
         (d, k, s) for d in (0.0, 0.5) for k in (1, 5) for s in (0, 1, 2)]
     for r in runs:  # each row's figures are its run's
-        s = json.loads((out / "runs" / f"drop{float(r['drop']):g}-exchange-every{r['exchange-every']}-seed{r['seed']}"
-                        / "summary.json").read_text())
+        s = summary(out / "runs" / f"drop{float(r['drop']):g}-exchange-every{r['exchange-every']}-seed{r['seed']}")
         assert r["status"] == "ok" and s["seed"] == int(r["seed"]) and s["exchange_every"] == int(r["exchange-every"])
         assert float(r["e_F"]) == s["formation_error"]["mean_last_half"]
         assert float(r["closed_loop_cost"]) == s["closed_loop_cost"]["mean_last_half"]

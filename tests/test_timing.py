@@ -14,12 +14,9 @@ from broker_free_sim.faults import FaultModel, LinkParams, parse_faults
 from broker_free_sim.inbox import Inbox
 from broker_free_sim.messages import Best, State
 from broker_free_sim.timing import Link, Timing, to_ns
+from tests.support import best
 
 MS = 1_000_000  # ns
-
-
-def best(robot, tick, generation, seq, final=False):
-    return Best(robot, tick, generation, np.zeros(3), np.zeros(18), 0.0, final, seq)
 
 
 def test_rounds_fall_every_generation_time_and_exchange_every_k():

@@ -5,26 +5,22 @@ from __future__ import annotations
 import copy
 import os
 import signal
-import struct
 import subprocess
 import sys
-from collections import defaultdict
 from pathlib import Path
 
 import numpy as np
-import pyarrow as pa
 import pytest
-from matplotlib import image as mpimg
 from rerun.chunk import RrdReader
 
 from broker_free_sim import scenario
 from broker_free_sim.model import rollout
 from broker_free_sim.messages import Best, Control, TickRecord, State, Telemetry
 from runtime.inprocess import InProcessRun, run_inprocess
+from tests.support import ROOT, index_values, png_size, summary, temporal
 from viz import plots
 from viz.recorder import Recorder
 
-ROOT = Path(__file__).resolve().parent.parent
 SHORT = {"duration": 2.0, "swarm.particles": 20, "swarm.generations": 10}
 
 
@@ -56,20 +52,6 @@ def recorded(tmp_path_factory):
     finally:
         recorder.close({"ticks": sc.ticks, "note": "closed by the fixture"})
     return sc, path, messages
-
-
-def temporal(path: Path) -> dict[str, list]:
-    """Entity path -> the non-static chunks logged to it."""
-    out = defaultdict(list)
-    for ch in RrdReader(path).stream().to_chunks():
-        if not ch.is_static:
-            out[ch.entity_path].append(ch)
-    return out
-
-
-def index_values(chunks, timeline: str) -> list[int]:
-    """The sorted values of one timeline over chunks (durations in integer nanoseconds)."""
-    return sorted(v for ch in chunks for v in ch.to_record_batch().column(timeline).cast(pa.int64()).to_pylist())
 
 
 def value_at(chunks, tick: int, column: str):
@@ -335,12 +317,6 @@ def test_recorder_rejects_what_is_not_a_run_message(tmp_path):
 # ---------------------------------------------------------------- plots
 
 
-def png_size(path: Path) -> tuple[int, int]:
-    data = path.read_bytes()
-    assert data[:8] == b"\x89PNG\r\n\x1a\n" and data[12:16] == b"IHDR"
-    return struct.unpack(">II", data[16:24])
-
-
 def test_plots_draw_the_runs_paths_and_errors(tmp_path):
     sc = short_scenario()
     run_inprocess(sc, tmp_path, quiet=True, plots=False)
@@ -379,9 +355,9 @@ def test_a_lossy_run_shows_the_counters_that_moved(tmp_path):
     assert "dropped (cumulative, per link)" in views and "missed (cumulative, per link)" in views
     assert "overflow (cumulative, per link)" not in views  # no queue: nothing overflowed
     dropped = temporal(tmp_path / "run.rrd")["/links/1-0/dropped"]
-    summary = __import__("json").loads((tmp_path / "summary.json").read_text())
+    saved = summary(tmp_path)
     last = max(index_values(dropped, "tick"))
-    assert value_at(dropped, last, "Scalars:scalars") == [summary["messages"]["links"]["1->0"]["dropped"]]
+    assert value_at(dropped, last, "Scalars:scalars") == [saved["messages"]["links"]["1->0"]["dropped"]]
 
 
 def test_compare_draws_each_runs_errors_and_refuses_bad_input(tmp_path, capsys):
