@@ -5,8 +5,7 @@ import subprocess
 import sys
 
 from broker_free_sim.kernel_cache import source_digest
-
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+from tests.support import ROOT
 SHOW = ("import os, broker_free_sim; core = os.environ['NUMBA_CACHE_DIR']; import agents; "
         "from numba.core import config; print(core, os.environ['NUMBA_CACHE_DIR'], config.CACHE_DIR)")
 
