@@ -3,7 +3,7 @@ import math
 import numpy as np
 
 from broker_free_sim.cost import swarm_cost
-from tests.test_model import hand_rollout
+from tests.support import hand_rollout
 
 
 def eq8(pose, plan, dt, ref, offset, P, Q, nb_states, nb_offsets):

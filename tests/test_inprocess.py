@@ -49,8 +49,7 @@ def test_same_seed_same_metrics_other_seed_other_metrics(tmp_path):
 
 def test_launch_cli_runs_the_same_as_the_api_and_prints_its_summary(tmp_path, capsys):
     out = tmp_path / "cli"
-    assert launch.main(["--inprocess", "--duration", "2", "--particles", "30", "--generations", "20",
-                        "--no-record", "--out", str(out)]) == 0
+    assert launch.main(["--inprocess", "--duration", "2", *SMALL, "--no-record", "--out", str(out)]) == 0
     printed = capsys.readouterr().out
     result, api = run(tmp_path, "api")
     assert (out / "metrics.csv").read_text() == (api / "metrics.csv").read_text()
