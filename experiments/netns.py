@@ -20,7 +20,8 @@ from pathlib import Path
 
 PYTHON = sys.executable
 RUN = [PYTHON, "-m", "formation_mpc", "run"]  # the installed command, from the folder the caller is in
-SMALL = ["--particles", "30", "--generations", "20"]
+# The flags the suite and the benchmarks run with (tests/support.py takes them from here):
+SMALL = ["--particles", "30", "--generations", "20"]  # a small swarm: quick closed-loop runs
 EXACT = ["--exchange-timeout", "30"]  # equal to the in-process run: a stall on a loaded machine must not become a miss
 THREE_HOSTS = {"a": ["plant"], "b": ["agent:0", "agent:1"], "c": ["agent:2"]}
 
@@ -247,15 +248,6 @@ class HostRun:
 
     def summary(self) -> dict:
         return json.loads((self.out / "summary.json").read_text())
-
-
-def inprocess(out: Path, *args) -> dict:
-    """The in-process run of the same scenario: its summary (metrics.csv beside it)."""
-    p = subprocess.run([*RUN, *args, "--inprocess", "--quiet", "--no-record", "--out", str(out)],
-                       capture_output=True, text=True, timeout=300)
-    if p.returncode != 0:
-        raise RuntimeError(f"in-process run failed: {p.stderr}")
-    return json.loads((out / "summary.json").read_text())
 
 
 def cut_and_rejoin(run: HostRun, host: str, after_s: float, cut_s: float, restart: bool = False) -> dict:

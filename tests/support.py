@@ -22,13 +22,16 @@ from pathlib import Path
 
 import numpy as np
 
+from experiments import netns
+
 ROOT = Path(__file__).resolve().parent.parent
 PYTHON = sys.executable
 
 # ---------------------------------------------------------------- the flags of a run
 
-SMALL = ["--particles", "30", "--generations", "20"]  # a small swarm: quick closed-loop runs
-EXACT = ["--exchange-timeout", "30"]  # bit-for-bit runs: a stall on a loaded machine must not become a miss
+# SMALL: a small swarm, quick closed-loop runs; EXACT: bit-for-bit runs. Defined once, in
+# the lab the benchmarks share, and handed on from here.
+SMALL, EXACT = netns.SMALL, netns.EXACT
 
 
 def scenario_of(*args):
