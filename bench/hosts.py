@@ -71,6 +71,7 @@ def observe(run_id: str, scenario_args: list[str], credentials: Path, connect: l
     wall time it was seen, as JSON lines, until the plant is gone or `seconds` pass."""
     from broker_free_sim.messages import TickRecord  # noqa: PLC0415
     from runtime.credentials import Credentials  # noqa: PLC0415
+    from runtime import liveliness  # noqa: PLC0415
     from runtime.node import Liveliness, Message, Node  # noqa: PLC0415
 
     sc = scenario_of(scenario_args)
@@ -78,14 +79,14 @@ def observe(run_id: str, scenario_args: list[str], credentials: Path, connect: l
     seen_plant = False
     with Node(sc, run_id, None, connect, creds) as node, open(out, "w") as f:
         node.bus.subscribe("record")
-        node.bus.watch_alive("alive/**")
+        node.bus.watch_alive(liveliness.EVERY)
         end = time.monotonic() + seconds
         while time.monotonic() < end:
             ev = node.receive(0.5)
             if isinstance(ev, Liveliness):
                 f.write(json.dumps({"wall": time.time(), "alive": ev.name, "up": ev.alive}) + "\n")
-                seen_plant |= ev.name == "plant" and ev.alive
-                if ev.name == "plant" and not ev.alive and seen_plant:
+                seen_plant |= ev.name == liveliness.PLANT and ev.alive
+                if ev.name == liveliness.PLANT and not ev.alive and seen_plant:
                     break
             elif isinstance(ev, Message) and isinstance(ev.msg, TickRecord):
                 f.write(json.dumps({"wall": time.time(), "tick": ev.msg.tick}) + "\n")
