@@ -127,9 +127,10 @@ class DistributedController:
         self._ref = np.zeros((0, 3))
 
     # -- what a controller implements ------------------------------------------------
-    def begin(self, tick: int, pose: np.ndarray, ref: np.ndarray, warm: np.ndarray) -> None:
-        """Set up the step from the pose, the reference over the horizon (N, 3) and the
-        warm start (the neighbours' first plans of the step are in already)."""
+    def begin(self, tick: int, warm: np.ndarray) -> None:
+        """Set up the step from the warm start; the step's pose and reference over the
+        horizon (N, 3) are set already (`cost_context_inputs`), and the neighbours' first
+        plans of the step are in."""
         raise NotImplementedError
 
     def round(self, r: int, last: int) -> tuple[float, float]:
@@ -228,13 +229,13 @@ class DistributedController:
             self._set_shift(k)
         self.sense(state)
         pose = self._pose = np.array(state.pose, dtype=float)
-        ref = self._ref = sc.reference.poses(tick * sc.dt + self.horizon_times)
+        self._ref = sc.reference.poses(tick * sc.dt + self.horizon_times)
         warm = shift_plan(self.plan) if tick > 0 else self.plan.copy()
         self.compute_s = time.perf_counter() - t0
         self.receive((yield self._best(0, pose, warm, np.nan)))
         t0 = time.perf_counter()
 
-        self.begin(tick, pose, ref, warm)
+        self.begin(tick, warm)
         last, every = self.rounds, sc.swarm.exchange_every
         costs, spreads = np.empty(last), np.empty(last)
         for r in range(1, last + 1):
@@ -281,12 +282,17 @@ class SinglePlanController(DistributedController):
         self.u = self.plan.copy()  # the plan being improved
         self.cost = 0.0  # J_j of u, as the last round found it
 
-    def begin(self, tick, pose, ref, warm) -> None:
+    def begin(self, tick, warm) -> None:
         """Start the step from the warm start: the last plan shifted by one input."""
         self.u = np.clip(warm, self.bounds.lo, self.bounds.hi)
 
     def plan_now(self) -> tuple[np.ndarray, float]:
         return self.u.copy(), self.cost
+
+    @staticmethod
+    def step_length(step: np.ndarray) -> float:
+        """How far a round moved u (RMS over the plan's inputs): the round's `spread`."""
+        return float(np.sqrt(np.mean(step ** 2)))
 
 
 Step = Generator[Best, "Iterable[Best] | None", Control]

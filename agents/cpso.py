@@ -17,14 +17,13 @@ Swarm arrays are dimension-major, (D, P): the loops run over contiguous particle
 
 `generation` takes some thirty inputs, many of them arrays of the same shape (P and Q,
 lo and hi): they are gathered by name, once a control step, in a `GenerationInputs`
-whose fields are the kernel's parameters, name for name and in order (checked when this
-module loads), and spread into the call. Passing the NamedTuple itself would cost 2 us of
+whose fields are the kernel's parameters, name for name and in order (checked by
+tests/test_cpso.py: a field out of order would hand it one array as another), and spread into the call. Passing the NamedTuple itself would cost 2 us of
 unboxing a call, 8 % of a generation.
 """
 
 from __future__ import annotations
 
-import inspect
 from dataclasses import dataclass
 from typing import NamedTuple
 
@@ -250,11 +249,3 @@ def generation(best, w, do_move, x, v, pbest, pbest_cost, pose, ref, offset, nb_
         _move(x=x, v=v, pbest=pbest, best=best, w=w, c1=c1, c2=c2, lo=lo, hi=hi, vmax=vmax, r=r)
     return spread, pbest_cost[best], best
 
-
-def _parameters(kernel) -> tuple[str, ...]:
-    return tuple(inspect.signature(kernel.py_func).parameters)
-
-
-# A field out of the kernel's order would hand it one array as another (P as Q) without an error.
-if _parameters(generation) != ("best", "w", "do_move") + GenerationInputs._fields:
-    raise TypeError("GenerationInputs' fields are not generation's parameters after best, w, do_move, in order")

@@ -25,7 +25,7 @@ class CPSOAgent(DistributedController):
         self.swarm: cpso.SwarmState | None = None
         self._r = np.empty(0)
 
-    def begin(self, tick, pose, ref, warm) -> None:
+    def begin(self, tick, warm) -> None:
         b = self.bounds
         if tick == 0 and self.scenario.swarm.first_step == "random":
             seeds = []  # every particle drawn: no plan of before to seed with

@@ -24,8 +24,6 @@ variables.
 
 from __future__ import annotations
 
-import numpy as np
-
 from agents.controller import SinglePlanController
 from agents.problem import projected_gradient_norm
 from agents.solvers import solve_robot
@@ -43,7 +41,7 @@ class DMPCAgent(SinglePlanController):
         step = self.relaxation * (best - self.u)
         self.u = self.u + step
         self.cost = problem.cost(self.u)
-        return self.cost, float(np.sqrt(np.mean(step ** 2)))
+        return self.cost, self.step_length(step)
 
     def report(self, tick: int) -> dict:
         out = super().report(tick)

@@ -31,4 +31,4 @@ class GradientAgent(SinglePlanController):
         self.cost, grad = self.robot_problem().cost_and_grad(self.u)
         moved = np.clip(self.u - self.step_size * grad, self.bounds.lo, self.bounds.hi)
         step, self.u = moved - self.u, moved
-        return self.cost, float(np.sqrt(np.mean(step ** 2)))
+        return self.cost, self.step_length(step)

@@ -57,7 +57,7 @@ def deadlocked(arrived, poses, speeds, scenario) -> np.ndarray:
     out = np.zeros(t, bool)
     if not s.active or t == 0:
         return out
-    ahead = sc.mpc.v_max * (sc.mpc.horizon - 1) * sc.mpc.prediction_dt  # the way a robot drives in a horizon
+    ahead = sc.mpc.horizon_travel
     at_rest = np.abs(speeds) < REST * sc.mpc.v_max
     away = ~arrived
     candidates = np.flatnonzero(away.any(axis=1) & ~(away & ~at_rest).any(axis=1))

@@ -30,20 +30,20 @@ import numpy as np
 from broker_free_sim.messages import LINK_COUNTS, Best
 from broker_free_sim.timing import Link
 
-NEVER = (-1, -1)  # the stamp (tick, round) of no best, before every other; its tick, -1, is before every tick
+NO_STAMP = (-1, -1)  # the stamp (tick, round) of no best, before every other; its tick, -1, is before every tick
 
 
 @dataclass(slots=True, eq=False)
 class Sender:
     """What robot j's inbox knows of one neighbour's bests: stamps are (tick, round), and
-    NEVER (a tick of -1) means none."""
+    NO_STAMP (a tick of -1) means none."""
 
     robot: int
     arrived: list[Best] = field(default_factory=list)  # arrived by the link model, not handed to the agent yet
-    last_offered: tuple[int, int] = NEVER  # the last best off the transport; NEVER again once the neighbour is lost
-    newest_resolved: tuple[int, int] = NEVER  # the newest whose fate is known: arrived or lost (the realtime wait)
+    last_offered: tuple[int, int] = NO_STAMP  # the last best off the transport; none again once lost
+    newest_resolved: tuple[int, int] = NO_STAMP  # the newest whose fate is known: arrived or lost (the realtime wait)
     last_final_tick: int = -1  # the last tick whose final best came off the transport
-    newest_taken: tuple[int, int] = NEVER  # the newest handed to the agent
+    newest_taken: tuple[int, int] = NO_STAMP  # the newest handed to the agent
     gave_up_tick: int = -1  # the tick in which a wait for it timed out: not waited for again in that tick
 
     def resolve(self, stamp: tuple[int, int]) -> None:
@@ -152,7 +152,7 @@ class Inbox:
             if sender.gave_up_tick == tick or (alive is not None and not alive(i)):
                 continue
             last = sender.last_offered
-            nxt = (tick, 0) if last == NEVER else timing.next_stamp(i, *last)
+            nxt = (tick, 0) if last == NO_STAMP else timing.next_stamp(i, *last)
             sent = timing.round_time(i, *nxt)
             earliest = sent if self.links is None else self.links[k].earliest_arrival(sent)
             if earliest <= now:
@@ -187,7 +187,7 @@ class Inbox:
         """The neighbour's agent is gone: a new one would start its own sequence."""
         k = self.index.get(neighbour)
         if k is not None:
-            self.senders[k].last_offered = NEVER
+            self.senders[k].last_offered = NO_STAMP
 
     # -- counts -----------------------------------------------------------------------
     def take_counts(self) -> dict:

@@ -44,8 +44,7 @@ def ghost_params(safety, mpc) -> np.ndarray:
     if not safety.separating or safety.passing == "none":
         return np.zeros(3)
     d = safety.min_separation
-    travel = mpc.v_max * (mpc.horizon - 1) * mpc.prediction_dt
-    return np.array([SIDE * d, NEAR * d, d * (1.0 + math.hypot(SIDE, NEAR)) + 2.0 * travel])
+    return np.array([SIDE * d, NEAR * d, d * (1.0 + math.hypot(SIDE, NEAR)) + 2.0 * mpc.horizon_travel])
 
 
 @njit(cache=True)

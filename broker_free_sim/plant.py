@@ -101,12 +101,13 @@ class Plant:
         sc, m = self.scenario, self.scenario.robots
         ref = sc.reference.poses(self.t)
         e_t, e_f, slots = formation_metrics(self.poses, sc.offsets, ref, sc.neighbours)
-        separation, clearance = self.safety.measure(self.tick, self.t, self.poses, self.distances())
+        distances = self.distances()
+        separation, clearance = self.safety.measure(self.tick, self.t, self.poses, distances)
         contacts = self.safety.onsets_now
         poses = self.poses.copy()
         fresh = {j: c for j, c in controls.items() if c.tick == self.tick}
         plans = np.array([fresh[j].plan if j in fresh else self.fallback_plan(j) for j in range(m)])
-        closed_loop_cost, prediction_error = self.evaluate(poses, plans, fresh)
+        closed_loop_cost, prediction_error = self.evaluate(poses, plans, fresh, distances)
         gaps = (math.nan,) * 3
         if self.gaps is not None and sc.gap_every and self.tick % sc.gap_every == 0:
             gaps = self.gaps.measure(self.tick, poses, plans, self.speeds)
@@ -133,13 +134,14 @@ class Plant:
         return {**self.actuators.settings(), "process_noise_rms": self.process_noise.rms(),
                 "measurement_noise_rms": self.measurement_noise.rms()}
 
-    def evaluate(self, poses, plans, fresh) -> tuple[float, np.ndarray]:
-        """The tick's closed-loop cost and per-link prediction errors (see TickRecord)."""
+    def evaluate(self, poses, plans, fresh, distances) -> tuple[float, np.ndarray]:
+        """The tick's closed-loop cost and per-link prediction errors (see TickRecord), from
+        the tick's poses and their pair distances."""
         sc = self.scenario
         mpc = sc.mpc
         ref = sc.reference.poses(self.t + self.horizon_times)
         tracks, owner = sensing_tracks(poses, self.speeds, sc.neighbours, sc.safety, mpc.horizon, mpc.prediction_dt,
-                                       self.distances())
+                                       distances)
         costs, states = costs_of_followed_plans(poses, plans, ref, sc.offsets, sc.neighbours, *self.weights,
                                                 mpc.prediction_dt, sc.safety, tracks, owner)
         errors = np.full(len(self.links), np.nan)

@@ -58,6 +58,11 @@ class Mpc:
     v_max: float = 10.0
     omega_max: float = math.pi
 
+    @property
+    def horizon_travel(self) -> float:
+        """The farthest a robot drives within the horizon, m (at v_max over N - 1 steps)."""
+        return self.v_max * (self.horizon - 1) * self.prediction_dt
+
 
 @dataclass(frozen=True)
 class Network:

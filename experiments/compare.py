@@ -26,7 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
-from experiments.sweep import AXES, SweepError, format_value, mean_and_var, parse_value, read_runs
+from experiments.sweep import AXES, SweepError, format_value, mean_and_var, parse_value, read_runs, value_kind
 
 PROG = "formation-mpc compare"
 DEFAULT_FIGURES = ("e_T", "e_F", "closed_loop_cost")
@@ -115,8 +115,7 @@ def parse_baseline(texts, axes) -> dict[str, str]:
         try:
             out[name] = value if flag is None else format_value(parse_value(flag, value))
         except ValueError:
-            raise CompareError(f"--baseline {text!r}: {name} takes {'P:Q pairs' if flag.nargs else flag.type.__name__}"
-                               " values") from None
+            raise CompareError(f"--baseline {text!r}: {name} takes {value_kind(flag)} values") from None
     return out
 
 

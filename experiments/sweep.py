@@ -115,6 +115,11 @@ def parse_value(flag: cli.Flag, text: str):
     return tuple(flag.type(x) for x in text.split(":")) if flag.nargs else flag.type(text)
 
 
+def value_kind(flag: cli.Flag) -> str:
+    """What parse_value takes, for an error: 'float', 'int', 'P:Q pairs'."""
+    return "P:Q pairs" if flag.nargs else flag.type.__name__
+
+
 def parse_axis(text: str) -> Axis:
     """'drop=0,0.3' -> Axis; argparse turns a ValueError into exit status 2 naming --grid."""
     name, eq, values = text.partition("=")
@@ -124,8 +129,7 @@ def parse_axis(text: str) -> Axis:
     try:
         parsed = tuple(parse_value(flag, v) for v in values.split(","))
     except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r}: {name} takes {'P:Q pairs' if flag.nargs else flag.type.__name__}"
-                                         " values, comma-separated") from None
+        raise argparse.ArgumentTypeError(f"{text!r}: {name} takes {value_kind(flag)} values, comma-separated") from None
     if flag.choices and any(v not in flag.choices for v in parsed):
         raise argparse.ArgumentTypeError(f"{text!r}: {name} takes {', '.join(flag.choices)}")
     if flag.nargs and any(len(v) != flag.nargs for v in parsed):

@@ -30,7 +30,7 @@ def _peer(idx, n, neighbours, endpoints, rounds, run_id, results, pingpong, cred
             bus.subscribe(f"best/{i}")
         bus.watch_alive(liveliness.EVERY)
         bus.declare_alive(liveliness.agent(idx))
-        node.wait_for_peers({str(i) for i in range(n)}, 30.0)
+        node.wait_for_peers({liveliness.agent(i) for i in range(n)}, 30.0)
         time.sleep(0.2)  # let every peer's subscriptions settle
         timing = Timing(sc)
         inbox = Inbox(idx, neighbours, timing)

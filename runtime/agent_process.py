@@ -59,7 +59,7 @@ class Exchange:
         every message is counted in the telemetry of its own tick (as in-process). They
         were sent with the neighbours' controls: a round trip at most, bounded anyway."""
         proc, alive = self.proc, self.proc.node.alive
-        proc.wait(lambda: proc.inbox.finals_pending(tick, lambda i: liveliness.ready(liveliness.agent(i)) in alive), tick)
+        proc.wait(lambda: proc.inbox.finals_pending(tick, lambda i: proc.ready_token[i] in alive), tick)
 
 
 class SyncExchange(Exchange):
@@ -122,6 +122,9 @@ class AgentProcess:
         self.timing = Timing(sc)
         self.inbox = Inbox(robot, self.agent.neighbours, self.timing, link_model(sc.network.faults, sc.seed),
                            staleness_for(sc))
+        # the neighbours' liveliness tokens, read at every wake of a wait
+        self.up_token = {i: liveliness.agent(i) for i in self.agent.neighbours}
+        self.ready_token = {i: liveliness.agent_ready(i) for i in self.agent.neighbours}
         self.mode_exchange = EXCHANGES[sc.network.mode](self)
         self.timeout = sc.network.exchange_timeout
         self.state: State | None = None
@@ -144,7 +147,7 @@ class AgentProcess:
             self.inbox.lost(robot)
 
     def live(self, i: int) -> bool:
-        return liveliness.agent(i) in self.node.alive
+        return self.up_token[i] in self.node.alive
 
     def wait(self, missing, tick: int, until: float = math.inf) -> None:
         """Take events while missing() names neighbours whose particles are still to come,
@@ -195,8 +198,8 @@ class AgentProcess:
         self.node.take_until(self.take_in, lambda: newer() or liveliness.PLANT not in self.node.alive,
                              block_on=f"state/{self.robot}")
         if not newer() and after_tick < self.node.scenario.ticks - 1:
-            self.node.wait_for_return(liveliness.PLANT, f"agent {self.robot}", after_tick, self.plant_timeout, self.take_in,
-                                      newer, block_on=f"state/{self.robot}")
+            self.node.wait_for_return(liveliness.PLANT, f"agent {self.robot}", after_tick, self.plant_timeout,
+                                      self.take_in, newer, block_on=f"state/{self.robot}")
         return self.state if newer() else None
 
     # -- the agent's life -----------------------------------------------------------------
@@ -235,7 +238,7 @@ def run_agent(scenario, robot: int, run_id: str, listen, connect, ready_timeout:
         bus.declare_alive(liveliness.agent(robot))  # after the subscribers: whoever sees it can reach them
         node.wait_for_peers({liveliness.PLANT} | {liveliness.agent(i) for i in proc.agent.neighbours}, ready_timeout,
                             proc.take_in)
-        bus.declare_alive(liveliness.ready(liveliness.agent(robot)))
+        bus.declare_alive(liveliness.agent_ready(robot))
         try:
             proc.run()
         finally:

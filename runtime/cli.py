@@ -300,3 +300,13 @@ def summary_table(s: dict) -> str:
         lines.append(f"  generations per tick {g['mean']:.4g} (min {g['min']}); stopped by the budget "
                      f"{g['budget_stops']} times")
     return "\n".join(lines)
+
+
+def show_outputs(out_dir: Path, result: dict, quiet: bool, plots: bool) -> None:
+    """After a run in this process: its figures, and its summary on the terminal."""
+    if plots:
+        from viz.plots import make_plots_or_warn  # noqa: PLC0415 -- matplotlib, only when drawn
+        make_plots_or_warn(out_dir)
+    if not quiet:
+        print(summary_table(result))
+        print(f"  outputs in {out_dir}")

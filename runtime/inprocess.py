@@ -25,7 +25,7 @@ from broker_free_sim.plant import Plant
 from broker_free_sim.runlog import RunLog, TelemetryLog, safety_summary, summary, write_outputs
 from broker_free_sim.scenario import Scenario
 from broker_free_sim.timing import Timing
-from runtime.cli import Progress, summary_table
+from runtime.cli import Progress, show_outputs
 from runtime import trace
 from runtime.link_trace import staleness_for
 from runtime.memory import peak_rss_mb
@@ -205,13 +205,3 @@ def run_inprocess(scenario: Scenario, out_dir: Path, quiet: bool = False, record
             recorder.close(result)
     show_outputs(out_dir, result, quiet, plots)
     return result
-
-
-def show_outputs(out_dir: Path, result: dict, quiet: bool, plots: bool) -> None:
-    """After a run in this process: its figures, and its summary on the terminal."""
-    if plots:
-        from viz.plots import make_plots_or_warn
-        make_plots_or_warn(out_dir)
-    if not quiet:
-        print(summary_table(result))
-        print(f"  outputs in {out_dir}")

@@ -24,9 +24,19 @@ def ready(name: str) -> str:
     return f"{name}/ready"
 
 
+def agent_ready(robot: int) -> str:
+    return ready(agent(robot))
+
+
 def robot_of(name: str) -> int | None:
     """The robot of an agent's up token ("j"); None for any other token."""
     return int(name) if name.isdigit() else None
+
+
+def people_order(name: str) -> tuple:
+    """A sort key: the agents by robot, then the other roles by name."""
+    robot = robot_of(name.partition("/")[0])
+    return (robot is None, robot or 0, name)
 
 
 def describe(name: str) -> str:

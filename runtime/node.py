@@ -147,8 +147,9 @@ class Node:
         """What a wait for `names` that timed out saw: who is still missing, who came, the
         links open, the endpoints this peer connects to."""
         def listing(found) -> str:
-            found = sorted(found, key=lambda n: (not n[0].isdigit(), int(n.split("/")[0]) if n[0].isdigit() else 0, n))
-            return ", ".join(map(liveliness.describe, found[:12])) + (f" and {len(found) - 12} more" if len(found) > 12 else "")
+            found = sorted(found, key=liveliness.people_order)
+            more = f" and {len(found) - 12} more" if len(found) > 12 else ""
+            return ", ".join(map(liveliness.describe, found[:12])) + more
 
         missing, seen = names - self.alive, names & self.alive
         links = len(list(self.session.info.peers_zid())) if self.session is not None else 0

@@ -84,7 +84,7 @@ class PlantProcess:
             node.take_until(self.take_in, deadline=self.t_start + k * self.period)
         t0 = time.monotonic()
         # the robots whose control of this tick the plant waits for: those ready as its state goes out
-        awaited = [j for j in range(self.scenario.robots) if liveliness.ready(liveliness.agent(j)) in node.alive]
+        awaited = [j for j in range(self.scenario.robots) if liveliness.agent_ready(j) in node.alive]
         for s in plant.states():
             node.publish(s)
         deadline = t0 + (self.period if self.realtime else self.scenario.network.control_timeout)
@@ -134,7 +134,7 @@ def run_plant(scenario, run_id: str, listen, connect, out_dir: Path, ready_timeo
         bus.subscribe("telemetry/*")
         bus.watch_alive(liveliness.EVERY)
         bus.declare_alive(liveliness.PLANT)
-        peers = ({liveliness.ready(liveliness.agent(j)) for j in range(scenario.robots)}
+        peers = ({liveliness.agent_ready(j) for j in range(scenario.robots)}
                  | ({liveliness.ready(liveliness.LOGGER)} if expect_logger else set()))
         progress = Progress(scenario.ticks, enabled=not quiet, label=f"{scenario.name} (distributed)")
         t0 = time.monotonic()

@@ -36,7 +36,7 @@ from broker_free_sim.plant import Plant
 from broker_free_sim.runlog import RunLog, TelemetryLog, safety_summary, summary, write_outputs
 from broker_free_sim.scenario import ScenarioError
 from runtime import trace as trace_mod
-from runtime.cli import Progress
+from runtime.cli import Progress, show_outputs
 from runtime.trace import NONE, TraceError, best_digest, control_digest
 
 
@@ -372,7 +372,6 @@ def run_replay(run_dir: Path, out_dir: Path, quiet: bool = False, record: Path |
         (out_dir / "summary.json").write_text(json.dumps(result, indent=2) + "\n")
         if recorder is not None:
             recorder.close(result)
-    from runtime.inprocess import show_outputs  # noqa: PLC0415 -- inprocess reaches this module through link_trace
     show_outputs(out_dir, result, quiet, plots)
     return result
 

@@ -30,6 +30,7 @@ fallback), events (the agent events noted during the tick, as JSON).
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import json
 import os
@@ -90,15 +91,11 @@ def scenario_digest(scenario) -> str:
     return hashlib.sha256(json.dumps(scenario.source, sort_keys=True).encode()).hexdigest()[:16]
 
 
-_CODE: str | None = None
-
-
+@functools.cache
 def code_digest() -> str:
-    """The sources a replay depends on: the controllers (agents/) and the core (broker_free_sim/)."""
-    global _CODE
-    if _CODE is None:
-        _CODE = kernel_cache.source_digest(Path(kernel_cache.__file__).parent, Path(agents.__file__).parent)
-    return _CODE
+    """The sources a replay depends on: the controllers (agents/) and the core (broker_free_sim/),
+    read once per process."""
+    return kernel_cache.source_digest(Path(kernel_cache.__file__).parent, Path(agents.__file__).parent)
 
 
 # ---------------------------------------------------------------- writing
