@@ -39,26 +39,10 @@ import threading
 import time
 from pathlib import Path
 
-from experiments.netns import EXACT, PYTHON, SMALL, THREE_HOSTS, HostRun, Lab, cut_and_rejoin, events, \
-    namespaces_unavailable
+from experiments.netns import EXACT, PYTHON, SMALL, THREE_HOSTS, HostRun, Lab, cut_and_rejoin, events, inprocess, \
+    namespaces_unavailable, scenario_of
 
 ROOT = Path(__file__).resolve().parent.parent  # the observer starts as -m bench.hosts from here
-
-
-def scenario_of(args: list[str]):
-    """The scenario of a run's flags, loaded as the command loads it."""
-    from broker_free_sim import scenario  # noqa: PLC0415
-    from formation_mpc.run import build_parser  # noqa: PLC0415
-    from runtime import cli  # noqa: PLC0415
-    a = build_parser().parse_args(args)
-    return scenario.load(a.scenario, cli.overrides(a))
-
-
-def inprocess(out: Path, *args: str) -> dict:
-    """The in-process run of the same flags (runtime/inprocess.py, in this process): its
-    summary; metrics.csv beside it."""
-    from runtime.inprocess import run_inprocess  # noqa: PLC0415
-    return run_inprocess(scenario_of(list(args)), out, quiet=True, plots=False)
 
 
 # ---------------------------------------------------------------- an observer of the run
@@ -74,7 +58,7 @@ def observe(run_id: str, scenario_args: list[str], credentials: Path, connect: l
     from runtime import liveliness  # noqa: PLC0415
     from runtime.node import Liveliness, Message, Node  # noqa: PLC0415
 
-    sc = scenario_of(scenario_args)
+    sc = scenario_of(*scenario_args)
     creds = Credentials.load(credentials, run_id, "logger")
     seen_plant = False
     with Node(sc, run_id, None, connect, creds) as node, open(out, "w") as f:

@@ -160,6 +160,32 @@ def qdisc_stats(ns: str, dev: str) -> dict:
 # ---------------------------------------------------------------- a run over the namespaces
 
 
+def scenario_of(*args):
+    """The scenario a run's flags stand for (a shipped name or a file, then flags), loaded
+    as the command loads it."""
+    from broker_free_sim import scenario  # noqa: PLC0415
+    from formation_mpc.run import build_parser  # noqa: PLC0415
+    from runtime import cli  # noqa: PLC0415
+    a = build_parser().parse_args([str(x) for x in args])
+    return scenario.load(a.scenario, cli.overrides(a))
+
+
+def inprocess(out: Path, *args) -> dict:
+    """The deterministic in-process run of the same flags (runtime/inprocess.py, in this
+    process: no interpreter to start, no figures) into `out`: its summary; metrics.csv is
+    beside it. The command's own --inprocess checks (sync mode only) are not made here."""
+    from runtime.inprocess import run_inprocess  # noqa: PLC0415
+    return run_inprocess(scenario_of(*args), out, quiet=True, plots=False)
+
+
+def ticks_written(out: Path) -> int:
+    """The rows of a run's metrics.csv so far (0 before it exists)."""
+    try:
+        return max(0, len((Path(out) / "metrics.csv").read_text().splitlines()) - 1)
+    except OSError:
+        return 0
+
+
 def hosts_toml(lab: Lab, placement: dict) -> str:
     """A hosts file placing each host's roles at its namespace's address."""
     return "\n".join(f'[[host]]\nname = "{h}"\naddress = "{lab.addresses[h]}"\nroles = {json.dumps(roles)}\n'
@@ -211,10 +237,7 @@ class HostRun:
             self.start(host)
 
     def rows(self) -> int:
-        try:
-            return max(0, len((self.out / "metrics.csv").read_text().splitlines()) - 1)
-        except OSError:
-            return 0
+        return ticks_written(self.out)
 
     def wait(self, timeout: float) -> dict[str, int | None]:
         """Each host's exit status (None: still running at the deadline)."""

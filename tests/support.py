@@ -34,14 +34,7 @@ PYTHON = sys.executable
 SMALL, EXACT = netns.SMALL, netns.EXACT
 
 
-def scenario_of(*args):
-    """The scenario that launch.py's flags stand for (a shipped name or a file, then flags),
-    loaded as launch.py loads it."""
-    from broker_free_sim import scenario
-    from formation_mpc.run import build_parser
-    from runtime import cli
-    a = build_parser().parse_args([str(x) for x in args])
-    return scenario.load(a.scenario, cli.overrides(a))
+scenario_of = netns.scenario_of  # the scenario of launch.py's flags, loaded as launch.py loads it
 
 
 def overrides(*flags) -> dict:
@@ -97,11 +90,9 @@ def distributed(tmp_path: Path, name: str, *args, timeout=120) -> str:
 
 
 def inprocess(tmp_path: Path, name: str, *args) -> str:
-    """The deterministic in-process run of launch.py's flags (runtime/inprocess.py, in this
-    process: no interpreter to start, no figures) into tmp_path/name: its metrics.csv;
-    summary.json is beside it."""
-    from runtime.inprocess import run_inprocess
-    run_inprocess(scenario_of(*args), tmp_path / name, quiet=True, plots=False)
+    """The deterministic in-process run of launch.py's flags (netns.inprocess: in this
+    process, no figures) into tmp_path/name: its metrics.csv; summary.json is beside it."""
+    netns.inprocess(tmp_path / name, *args)
     return (tmp_path / name / "metrics.csv").read_text()
 
 
@@ -119,10 +110,7 @@ def metrics(run_dir: Path) -> dict:
     return load_metrics(Path(run_dir) / "metrics.csv")
 
 
-def ticks_written(run_dir: Path) -> int:
-    """The rows of metrics.csv so far (0 before it exists)."""
-    path = Path(run_dir) / "metrics.csv"
-    return max(0, len(path.read_text().splitlines()) - 1) if path.exists() else 0
+ticks_written = netns.ticks_written  # the rows of metrics.csv so far (0 before it exists)
 
 
 def temporal(path: Path) -> dict[str, list]:

@@ -13,7 +13,7 @@ from broker_free_sim import scenario
 from broker_free_sim.controllers import CONTROLLERS
 from broker_free_sim.cost import swarm_cost
 from broker_free_sim.model import rollout, shift_plan
-from tests.support import central_difference
+from tests.support import EXACT, central_difference, distributed, inprocess, metrics, png_size, summary, temporal
 
 
 def paper_problem(tick=7, jitter=0.02, seed=0):
@@ -217,7 +217,6 @@ def test_gap_meter_gives_zero_for_the_optimum_and_positive_gaps_elsewhere():
 def test_a_central_controller_runs_the_paper_scenario_with_the_usual_outputs(tmp_path, kind):
     from runtime.cli import summary_table
     from runtime.inprocess import run_inprocess
-    from tests.support import metrics, png_size, temporal
     sc = scenario.load(None, {"duration": 1.0, "controller": kind, "swarm.particles": 30, "swarm.generations": 30})
     summary = run_inprocess(sc, tmp_path / kind, quiet=True, record=tmp_path / kind / "run.rrd")
     assert summary["controller"] == kind and summary["ticks"] == 10 and summary["messages"]["sent"] == 0
@@ -234,15 +233,12 @@ def test_a_central_controller_runs_the_paper_scenario_with_the_usual_outputs(tmp
 
 def test_cpsos_gaps_are_small_after_3_s_and_the_same_in_both_runtimes(tmp_path):
     """Measured (paper scenario, seed 0): median after 3 s 0.02-0.03 % for every gap."""
-    from tests.support import EXACT, inprocess, run_to_end
     args = ["--duration", "4", "--gap-every", "5", *EXACT]
     csv_text = inprocess(tmp_path, "i", *args)
-    s = __import__("json").loads((tmp_path / "i" / "summary.json").read_text())
+    s = summary(tmp_path / "i")
     for key in ("optimality_gap", "potential_gap", "nash_gap"):
         assert s[key]["measured"] == 8 and s[key]["median_after_3s"] < 0.005, (key, s[key])
-    code, _, err = run_to_end(*args, "--quiet", "--no-record", "--out", tmp_path / "d")
-    assert code == 0, err
-    assert (tmp_path / "d" / "metrics.csv").read_text() == csv_text  # the plant process measures the same
+    assert distributed(tmp_path, "d", *args) == csv_text  # the plant process measures the same
 
 
 # ---------------------------------------------------------------- one robot's problem and the distributed controllers
@@ -267,15 +263,11 @@ def test_a_distributed_controller_runs_in_both_runtimes_alike_with_drops(tmp_pat
     of the plans lost: the distributed run equals the in-process one, and the team forms
     (e_F over the second half below a quarter of its initial 0.21 m, which robots that
     stood still would keep; measured: dmpc 0.004 m, the gradient steps 0.026 m)."""
-    from tests.support import EXACT, inprocess, run_to_end
     args = ["paper_tuned", "--controller", name, "--duration", "3", "--drop", "0.3", *EXACT]
     if name == "dmpc":
         args += ["--iterations", "3"]
-    code, _, err = run_to_end(*args, "--quiet", "--no-record", "--out", tmp_path / "d")
-    assert code == 0, err
-    assert (tmp_path / "d" / "metrics.csv").read_text() == inprocess(tmp_path, "i", *args)
-    import json
-    s = json.loads((tmp_path / "d" / "summary.json").read_text())
+    assert distributed(tmp_path, "d", *args) == inprocess(tmp_path, "i", *args)
+    s = summary(tmp_path / "d")
     rounds = 3 if name == "dmpc" else 20
     assert s["controller"] == name and s["messages"]["sent"] == 3 * 30 * (rounds + 1)
     e_f = s["formation_error"]

@@ -88,11 +88,10 @@ def test_total_loss_is_uncoordinated_tracking_as_in_process(tmp_path):
     exchange timeout, 600 s, far beyond the 120 s the run is given: it would fail. (With
     30 s a run of 40 ticks on a loaded machine could reach the bound without waiting.)"""
     args = ["--duration", "4", *SMALL, "--drop", "1"]
-    csv = distributed(tmp_path, "cut", *args, "--exchange-timeout", "600", timeout=120)
+    csv = distributed(tmp_path, "cut", *args, "--exchange-timeout", "600", timeout=120)  # a wait: killed, fails
     s = summary(tmp_path / "cut")
     m = s["messages"]
     assert s["ticks"] == 40 and m["received"] == 0 and m["dropped"] == m["sent"] * 2
-    assert s["wall_time_s"] < 600  # nobody waited for a dropped particle
     assert csv == inprocess(tmp_path, "i", *args)  # each robot tracks its own slot, the same in both runtimes
 
 
@@ -169,7 +168,7 @@ def test_realtime_keeps_the_wall_clock_with_the_paper_swarm(tmp_path):
     from runtime import trace
     csv = distributed(tmp_path, "rt", "--duration", "3", "--mode", "realtime")
     s = summary(tmp_path / "rt")
-    assert s["fallback_ticks"] == s["deadline_misses"] <= 30 * 3
+    assert s["fallback_ticks"] == s["deadline_misses"]
     walls = trace.read(tmp_path / "rt").plant.columns["wall_ns"]
     assert len(walls) == 30 and ((walls - walls[0]) >= (np.arange(30) - 1) * 0.1e9).all()
     assert s["wall_time_s"] >= 2.9

@@ -129,7 +129,7 @@ def test_a_wait_wakes_when_a_peer_comes(two_buses):
     ev = None
     while ev is None and time.monotonic() - t0 < WAIT_S:  # blocked on best/1, woken by the token
         ev = receiver.get(WAIT_S, block_on="best/1")
-    assert ev == (ALIVE, "1", True) and time.monotonic() - t0 < WAIT_S  # before the wait's deadline
+    assert ev == (ALIVE, "1", True) and time.monotonic() - t0 < 10.0  # woken, long before the deadline
 
 
 def test_a_wait_blocks_on_the_preferred_channel(two_buses):
@@ -149,6 +149,6 @@ def test_a_wait_blocks_on_the_preferred_channel(two_buses):
         threading.Timer(0.2, pub.put, args=(b"two",)).start()
         t0 = time.monotonic()
         assert receiver.get(WAIT_S, block_on="best/1") == (MESSAGE, "best/1", b"two")
-        assert time.monotonic() - t0 < WAIT_S  # woken by the sample, before the wait's deadline
+        assert time.monotonic() - t0 < 5.0  # woken by the sample, long before the deadline
     finally:
         pub.undeclare()
