@@ -17,6 +17,7 @@ import numpy as np
 from agents import cpso
 from agents.problem import JointProblem, as_plans, joint_swarm_costs, robot_costs_and_states
 from agents.solvers import default_starts, minimise_joint, shift_joint
+from broker_free_sim import streams
 from broker_free_sim.controllers import CONTROLLERS as REGISTRY
 from broker_free_sim.messages import Control, Telemetry
 
@@ -33,14 +34,16 @@ class CentralPSOResult:
     rollouts: int  # single-robot rollouts performed: M * P * G
 
 
-def central_pso_step(problem: JointProblem, previous, rng: np.random.Generator, swarm=None,
+def central_pso_step(problem: JointProblem, previous, seed: int, tick: int, swarm=None,
                      potential: bool = False) -> CentralPSOResult:
     """One control step of a PSO over the joint plan (dimension M*D) minimising S (or Phi).
 
     Same steps and parameters as CPSO (agents/cpso.py, `swarm` a scenario.Swarm, paper
     defaults) and the same budget: P particles x G generations, each joint particle M
     single-robot rollouts, as M CPSO swarms of P particles cost. Warm start: `previous`
-    (M, D) shifted by one input per robot, or standstill when None (the first step).
+    (M, D) shifted by one input per robot, or standstill when None (the first step). Its
+    draws are the run's streams of the team's swarm (broker_free_sim/streams.py: robot
+    TEAM), at this tick.
     """
     if swarm is None:
         from broker_free_sim.scenario import Swarm  # noqa: PLC0415
@@ -50,8 +53,8 @@ def central_pso_step(problem: JointProblem, previous, rng: np.random.Generator, 
     shape = (pr.robots, pr.plan_size)
     warm = np.zeros(shape) if previous is None else shift_joint(previous)
     box = cpso.Bounds.of(pr.lo, pr.hi, swarm.velocity_limit)
-    state = cpso.initial_swarm([warm.ravel()], pr.lo, pr.hi, swarm.particles, rng)
-    r = np.empty((2,) + state.x.shape)
+    state = cpso.initial_swarm([warm.ravel()], pr.lo, pr.hi, swarm.particles,
+                               streams.key(seed, streams.SWARM_INIT, streams.TEAM, tick))
     history = np.empty(swarm.generations)
     rollouts = 0
     for g in range(1, swarm.generations + 1):
@@ -60,9 +63,8 @@ def central_pso_step(problem: JointProblem, previous, rng: np.random.Generator, 
         cpso.update_bests(state, costs)
         history[g - 1] = state.gbest_cost
         if g < swarm.generations:
-            rng.random(out=r)  # r1, r2 per particle and dimension (eq. 3)
             w = cpso.inertia(g, swarm.generations, swarm.inertia_start, swarm.inertia_end)
-            cpso.move(state, w, swarm.c1, swarm.c2, box, r)
+            cpso.move(state, w, swarm.c1, swarm.c2, box, streams.key(seed, streams.SWARM_MOVE, streams.TEAM, tick, g))
     return CentralPSOResult(state.gbest.reshape(shape), state.gbest_cost, history, rollouts)
 
 
@@ -70,8 +72,9 @@ class CentralController:
     """A centralised baseline run as the team's controller: one joint plan per control step.
 
     central-opt: `minimise_joint` of S from the shifted previous solution, standstill and
-    two seeded random points (the best kept). central-pso: `central_pso_step`, CPSO's
-    rollout budget. Draws come from the controller's own seeded generator.
+    two seeded random points (the best kept), drawn from the controller's own seeded
+    generator. central-pso: `central_pso_step`, CPSO's rollout budget, on the run's keyed
+    streams.
     """
 
     def __init__(self, scenario, kind: str):
@@ -92,7 +95,7 @@ class CentralController:
             sol = minimise_joint(pr, default_starts(pr, self.previous, self.rng))
             plans, best_cost, iterations, grad_norm = sol.plans, np.array([sol.cost]), sol.total_iterations, sol.grad_norm
         else:
-            res = central_pso_step(pr, self.previous, self.rng, self.scenario.swarm)
+            res = central_pso_step(pr, self.previous, self.scenario.seed, tick, self.scenario.swarm)
             plans, best_cost, iterations, grad_norm = res.plans, res.history, len(res.history), math.nan
         self.previous = plans
         compute_s = time.perf_counter() - t0

@@ -50,11 +50,6 @@ from broker_free_sim.sensing import SensedTracks
 from broker_free_sim.timing import Timing
 
 
-def robot_rng(seed: int, robot: int) -> np.random.Generator:
-    """Robot j's own generator: its draws do not depend on the other robots."""
-    return np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(robot,)))
-
-
 def implementation(name: str):
     """The class registered for controller `name` (broker_free_sim/controllers.py)."""
     module, cls = CONTROLLERS[name].target.split(":")
@@ -62,7 +57,7 @@ def implementation(name: str):
 
 
 def create(scenario: Scenario, robot: int) -> "DistributedController":
-    """Robot `robot`'s controller of the scenario's (distributed) kind."""
+    """Robot `robot`'s controller of the scenario's (distributed) kind, on arrays of its own."""
     if not scenario.distributed:
         raise ValueError(f"controller {scenario.controller} plans for the whole team: it has no robot agents")
     return implementation(scenario.controller)(scenario, robot)
@@ -85,19 +80,72 @@ def load_controller_kernels(scenario: Scenario) -> None:
     controller.report(0)
 
 
+class StepArrays:
+    """The arrays of the control steps of the robots one process holds, R of them, each
+    robot's a view: its pose and reference over the horizon, its slot, and the neighbours'
+    plans it holds, as one table of slots (robot r's neighbours in the scenario's order, in
+    nb_ptr[r]:nb_ptr[r + 1]) that a team's compiled kernels read and its in-memory links
+    write (agents/team.py). A lone controller has a table of its own (R = 1)."""
+
+    def __init__(self, scenario: Scenario, robots):
+        sc, mpc = scenario, scenario.mpc
+        self.scenario = sc
+        self.robots = np.array(robots, np.int64).reshape(-1)
+        m, n_states, d = len(self.robots), mpc.horizon, 2 * (mpc.horizon - 1)
+        counts = [len(sc.neighbours[j]) for j in self.robots]
+        self.nb_ptr = np.zeros(m + 1, np.int64)
+        self.nb_ptr[1:] = np.cumsum(counts)
+        self.senders = np.array([i for j in self.robots for i in sc.neighbours[j]], np.int64)  # each slot's neighbour
+        # writable copies: numba compiles read-only arrays 5x slower here
+        self.pose = np.zeros((m, 3))  # the step's pose
+        self.ref = np.zeros((m, n_states, 3))  # the reference over the horizon
+        self.offset = np.asarray(sc.offsets, float)[self.robots].reshape(m, 2).copy()
+        e = int(self.nb_ptr[-1])
+        self.nb_offsets = np.asarray(sc.offsets, float)[self.senders].reshape(e, 2).copy()
+        self.nb_poses = np.empty((e, 3))
+        self.nb_plans = np.empty((e, d))
+        self.nb_shifts = np.empty(e, np.int64)  # plan ages in prediction steps, -1: none usable
+        self.nb_stamp = np.empty((e, 2), np.int64)  # (tick, round) of the plan held, (-1, -1): none
+        self.seq = np.zeros(m, np.int64)  # each robot's last message's sequence number
+        self.sent = np.zeros(m, np.int64)  # the bests each robot published this tick
+        for r in range(m):
+            self.reset(r)
+
+    def slots(self, r: int) -> slice:
+        return slice(int(self.nb_ptr[r]), int(self.nb_ptr[r + 1]))
+
+    def reset(self, r: int) -> None:
+        """Robot r's neighbours as a new agent holds them: none heard from, each assumed to
+        stand still at its start pose."""
+        s = self.slots(r)
+        self.nb_poses[s] = np.asarray(self.scenario.initial_poses, float)[self.senders[s]].reshape(-1, 3)
+        self.nb_plans[s] = 0.0
+        self.nb_shifts[s] = 0
+        self.nb_stamp[s] = -1
+        self.seq[r] = 0
+        self.sent[r] = 0
+
+
 class DistributedController:
     """What every distributed controller shares (see the module docstring): the
     neighbours' plans and their ages, what the robot senses, the round loop with its
-    exchanges and budget, the messages, the report."""
+    exchanges and budget, the messages, the report.
 
-    def __init__(self, scenario: Scenario, robot: int):
+    Its arrays are robot `index`'s views of `arrays` (StepArrays: a team's, whose kernels
+    and in-memory links read and write them in place), or of a table of its own."""
+
+    Arrays = StepArrays  # what a team of this controller holds (a subclass may add its own arrays)
+
+    def __init__(self, scenario: Scenario, robot: int, arrays: StepArrays | None = None, index: int = 0):
         sc, mpc = scenario, scenario.mpc
         self.scenario, self.robot = sc, robot
         self.neighbours = sc.neighbours[robot]
-        self.rng = robot_rng(sc.seed, robot)
+        if arrays is None:
+            arrays = type(self).Arrays(sc, [robot])
+        arrays.reset(index)
+        self.arrays, self.index = arrays, index
         self.bounds = cpso.Bounds.of(*cpso.bounds(mpc.horizon, mpc.v_max, mpc.omega_max), sc.swarm.velocity_limit)
-        # writable copies: numba compiles read-only arrays 5x slower here
-        self.offset = np.array(sc.offsets[robot], float)
+        self.offset = arrays.offset[index]
         self.P, self.Q = np.array(mpc.P, float), np.array(mpc.Q, float)
         self.plan = np.zeros(2 * (mpc.horizon - 1))  # standstill before the first step
         self.horizon_times = np.arange(mpc.horizon) * mpc.prediction_dt
@@ -107,24 +155,30 @@ class DistributedController:
         self.sensed_nb = np.zeros(0, np.int64)  # the neighbour index of each, -1 for none
         self.tracks = SensedTracks(sc.safety.sensed_track == "observed", sc.dt, mpc.horizon, mpc.prediction_dt)
         self.passing = ghost_params(sc.safety, mpc)  # the ghosts that make robots pass on the right (zeros: none)
-        n = len(self.neighbours)
         self.nb_index = {i: k for k, i in enumerate(self.neighbours)}
-        self.nb_offsets = np.asarray(sc.offsets, float)[list(self.neighbours)].reshape(n, 2)
-        # Before a neighbour's first plan arrives, assume it stands still at its start.
-        self.nb_poses = np.asarray(sc.initial_poses, float)[list(self.neighbours)].reshape(n, 3)
-        self.nb_plans = np.zeros((n, self.plan.shape[0]))
-        self.nb_stamp = [(-1, -1)] * n  # (tick, round) of the plan held, per neighbour
-        self.nb_shifts = np.zeros(n, np.int64)
-        self.steps_per_tick = sc.dt / mpc.prediction_dt
+        s = arrays.slots(index)  # the neighbours' plans held: views of the team's table
+        self.nb_offsets, self.nb_poses, self.nb_plans = arrays.nb_offsets[s], arrays.nb_poses[s], arrays.nb_plans[s]
+        self.nb_shifts, self.nb_stamp = arrays.nb_shifts[s], arrays.nb_stamp[s]
+        self.shift_of_age = shift_table(sc.dt / mpc.prediction_dt, mpc.horizon)
         self.rounds = Timing(sc).rounds[robot]  # the rounds that fit the compute budget
         self.tick = 0
-        self.seq = 0  # per-sender message sequence number (the fault model's draws key on it)
-        self.sent = 0  # bests published this tick
         self.last_costs = np.zeros(0)
         self.last_spreads = np.zeros(0)
         self.compute_s = 0.0
-        self._pose = np.zeros(3)  # the step's pose and reference over the horizon (N, 3)
-        self._ref = np.zeros((0, 3))
+        self._pose = arrays.pose[index]  # the step's pose and reference over the horizon (N, 3)
+        self._ref = arrays.ref[index]
+        self._sent_pose = self._pose.copy()
+        self._warm = self.plan
+
+    @property
+    def seq(self) -> int:
+        """The sequence number of the last best sent (the fault model's draws key on it)."""
+        return int(self.arrays.seq[self.index])
+
+    @property
+    def sent(self) -> int:
+        """The bests sent this tick."""
+        return int(self.arrays.sent[self.index])
 
     # -- what a controller implements ------------------------------------------------
     def begin(self, tick: int, warm: np.ndarray) -> None:
@@ -149,30 +203,27 @@ class DistributedController:
     # -- the neighbours ----------------------------------------------------------------
     def receive(self, messages: Iterable[Best]) -> None:
         """Keep, per neighbour, the newest plan received."""
+        stamp = self.nb_stamp
         for m in messages:
             k = self.nb_index.get(m.robot)
-            if k is not None and (m.tick, m.generation) > self.nb_stamp[k]:
-                self.nb_stamp[k] = (m.tick, m.generation)
+            if k is not None and (m.tick, m.generation) > (stamp[k, 0], stamp[k, 1]):
+                stamp[k] = m.tick, m.generation
                 self.nb_poses[k] = m.pose
                 self.nb_plans[k] = m.plan
-                if m.tick == self.tick:
-                    self.nb_shifts[k] = 0
-                else:
-                    self._set_shift(k)
+                self.nb_shifts[k] = 0 if m.tick == self.tick else self.shift_of_age(self.tick - m.tick)
 
-    def neighbour_ages(self) -> list[int]:
+    def neighbour_ages(self) -> np.ndarray:
         """Age in ticks of the plan held for each neighbour (-1: none received yet)."""
-        return [-1 if t < 0 else self.tick - t for t, _ in self.nb_stamp]
+        held = self.nb_stamp[:, 0]
+        return np.where(held < 0, -1, self.tick - held)
 
-    def _set_shift(self, k: int) -> None:
-        """Advance an old plan to this tick; drop a neighbour whose plan is older than the horizon.
-
-        A neighbour never heard from is assumed to stand still at its start pose, a plan
-        as old as the run: it ages out like any other, leaving the robot to track alone.
-        """
-        held = max(self.nb_stamp[k][0], 0)
-        shift = int(round((self.tick - held) * self.steps_per_tick))
-        self.nb_shifts[k] = shift if shift < self.scenario.mpc.horizon else -1
+    def age_plans(self) -> None:
+        """Advance every plan held to this tick; drop a neighbour whose plan is older than
+        the horizon. A neighbour never heard from is assumed to stand still at its start
+        pose, a plan as old as the run: it ages out like any other, leaving the robot to
+        track alone."""
+        ages = self.tick - np.maximum(self.nb_stamp[:, 0], 0)
+        self.nb_shifts[:] = [self.shift_of_age(int(a)) for a in ages]
 
     def neighbour_states(self) -> np.ndarray:
         """The neighbours' predicted states (n, N, 3) from the plans held (zeros where none is usable)."""
@@ -216,27 +267,39 @@ class DistributedController:
         self.sensed = self.tracks.predict(state.tick, state.sensed_ids, state.sensed)
         self.sensed_nb = np.array([self.nb_index.get(int(i), -1) for i in state.sensed_ids], np.int64)
 
-    # -- one control step --------------------------------------------------------------
+    # -- one control step, in phases (the generator below, and a team's batched rounds) --
+    def open_step(self, state: State) -> None:
+        """Tick state.tick from state.pose: the step's pose, reference, sensing and plans
+        held set up, and its round-0 plan, the warm start (the last plan shifted by one input)."""
+        t0 = time.perf_counter()
+        sc = self.scenario
+        tick = self.tick = state.tick
+        self.arrays.sent[self.index] = 0
+        self.age_plans()
+        self.sense(state)
+        self._pose[:] = state.pose
+        self._sent_pose = self._pose.copy()  # what the step's bests carry: the view is the next step's
+        self._ref[:] = sc.reference.poses(tick * sc.dt + self.horizon_times)
+        self._warm = shift_plan(self.plan) if tick > 0 else self.plan.copy()
+        self.compute_s = time.perf_counter() - t0
+
+    def close_step(self, plan: np.ndarray, cost: float, costs: np.ndarray, spreads: np.ndarray) -> Control:
+        """The step's Control: the final plan's first input, the plan, its cost, what it was
+        made against; costs and spreads of the rounds run, for the report."""
+        self.plan = plan
+        self.last_costs, self.last_spreads = costs, spreads
+        h = plan.shape[0] // 2
+        return Control(self.robot, self.tick, float(plan[0]), float(plan[h]), plan, cost, self.predictions())
+
     def control_step(self, state: State, stop: Callable[[], bool] | None = None
                      ) -> Generator[Best, Iterable[Best], Control]:
         """Tick state.tick from state.pose: yields each exchange's best, is sent back the
         neighbours' bests, returns the Control. stop(): an anytime stop (realtime mode)."""
+        self.open_step(state)
+        self.receive((yield self._best(0, self._warm, np.nan)))
         t0 = time.perf_counter()
-        sc = self.scenario
-        tick = self.tick = state.tick
-        self.sent = 0
-        for k in range(len(self.neighbours)):
-            self._set_shift(k)
-        self.sense(state)
-        pose = self._pose = np.array(state.pose, dtype=float)
-        self._ref = sc.reference.poses(tick * sc.dt + self.horizon_times)
-        warm = shift_plan(self.plan) if tick > 0 else self.plan.copy()
-        self.compute_s = time.perf_counter() - t0
-        self.receive((yield self._best(0, pose, warm, np.nan)))
-        t0 = time.perf_counter()
-
-        self.begin(tick, warm)
-        last, every = self.rounds, sc.swarm.exchange_every
+        self.begin(self.tick, self._warm)
+        last, every = self.rounds, self.scenario.swarm.exchange_every
         costs, spreads = np.empty(last), np.empty(last)
         for r in range(1, last + 1):
             costs[r - 1], spreads[r - 1] = self.round(r, last)
@@ -245,23 +308,19 @@ class DistributedController:
                 continue  # no exchange this round: go on against the plans held
             plan, cost = self.plan_now()
             self.compute_s += time.perf_counter() - t0
-            received = yield self._best(r, pose, plan, cost, final)
+            received = yield self._best(r, plan, cost, final)
             t0 = time.perf_counter()
             if final:
                 break
             self.receive(received)
-
-        self.plan = plan
-        self.last_costs, self.last_spreads = costs[:r], spreads[:r]
-        h = self.plan.shape[0] // 2
+        control = self.close_step(plan, cost, costs[:r], spreads[:r])
         self.compute_s += time.perf_counter() - t0
-        return Control(self.robot, tick, float(self.plan[0]), float(self.plan[h]), self.plan, cost,
-                       self.predictions())
+        return control
 
-    def _best(self, generation, pose, plan, cost, final=False) -> Best:
-        self.seq += 1
-        self.sent += 1
-        return Best(self.robot, self.tick, generation, pose, plan, cost, final, self.seq)
+    def _best(self, generation, plan, cost, final=False) -> Best:
+        self.arrays.seq[self.index] += 1
+        self.arrays.sent[self.index] += 1
+        return Best(self.robot, self.tick, generation, self._sent_pose, plan, cost, final, self.seq)
 
     def report(self, tick: int) -> dict:
         """What this robot tells of its last control step: Telemetry's fields that are its own."""
@@ -270,6 +329,21 @@ class DistributedController:
         return {"robot": self.robot, "tick": tick, "best_cost": self.last_costs, "spread": self.last_spreads,
                 "compute_s": self.compute_s, "sent": self.sent, "iterations": len(self.last_costs),
                 "age": np.asarray(self.neighbour_ages(), np.int64), "endpoints": np.ascontiguousarray(endpoints)}
+
+
+def shift_table(steps_per_tick: float, horizon: int) -> Callable[[int], int]:
+    """A plan's shift in prediction steps for its age in ticks (its tick to this one's),
+    -1 once it reaches beyond the horizon: no longer usable."""
+    shifts = []
+    while True:
+        shift = int(round(len(shifts) * steps_per_tick))
+        if shift >= horizon:
+            break
+        shifts.append(shift)
+
+    def of_age(age: int) -> int:
+        return shifts[age] if 0 <= age < len(shifts) else -1
+    return of_age
 
 
 class SinglePlanController(DistributedController):

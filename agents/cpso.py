@@ -4,22 +4,33 @@ The optimiser is a few pure steps over one swarm state, each compiled and usable
   initial_swarm   own warm start + neighbours' best particles + uniform rest (2.1.1)
   update_bests    personal and global bests from this generation's costs (Algorithm 1)
   move            eq. 3 (velocity, clamped) then eq. 2 (position, clipped to the bounds)
-`generation` fuses evaluation against the neighbours' bests (2.1.2), update_bests and
-move into one compiled call: the hot path, ~300 calls per control step of the paper
-scenario. The exchange of global bests happens between calls, outside.
+`team_generation` fuses evaluation against the neighbours' bests held (2.1.2),
+update_bests and move into one compiled call for every robot a process holds: the hot
+path, one call per generation whether the process holds one robot (an agent process) or
+the whole team (the in-process runtime), its robots spread over the machine's cores. The
+exchange of global bests happens between calls, outside (agents/team.py).
+
+Every draw is made inside the compiled steps from the run's keyed streams
+(broker_free_sim/streams.py, numerics version 2): the uniform particles of robot j's
+swarm at tick k from the stream (seed, SWARM_INIT, j, k), the r1 and r2 of its move after
+generation g from (seed, SWARM_MOVE, j, k, g), one draw per particle and dimension giving
+both. So a robot's swarm is the same whichever process, thread or order computes it.
 
 Algorithm 1 moves the swarm after every evaluation; the move after the last one is never
 evaluated (the step ends with the global best), so it is not made: G evaluations and G - 1
 moves, move l with inertia w_l falling linearly from w_1 to w_G (0.9 to 0.4; the last move
-made is w_{G-1}), the r1, r2 of every generation drawn as Algorithm 1 draws them.
+made is w_{G-1}).
 
-Swarm arrays are dimension-major, (D, P): the loops run over contiguous particles.
+Swarm arrays are dimension-major, (D, P): the loops run over contiguous particles. A
+team's arrays stack its robots' on a first axis, (R, D, P), and its neighbours' plans
+held as one table of slots with robot r's in nb_ptr[r]:nb_ptr[r + 1] (agents/team.py
+StepArrays): each robot's slice is exactly the arrays a lone robot would have, so a robot
+computes the same bits alone or in a team.
 
-`generation` takes some thirty inputs, many of them arrays of the same shape (P and Q,
-lo and hi): they are gathered by name, once a control step, in a `GenerationInputs`
-whose fields are the kernel's parameters, name for name and in order (checked by
-tests/test_cpso.py: a field out of order would hand it one array as another), and spread into the call. Passing the NamedTuple itself would cost 2 us of
-unboxing a call, 8 % of a generation.
+`team_generation` takes some thirty inputs, many of them arrays of the same shape (P and
+Q, lo and hi): they are gathered by name in a `TeamInputs` whose fields are the kernel's
+parameters, name for name and in order (checked by tests/test_cpso.py: a field out of
+order would hand it one array as another), and spread into the call.
 """
 
 from __future__ import annotations
@@ -28,11 +39,12 @@ from dataclasses import dataclass
 from typing import NamedTuple
 
 import numpy as np
-from numba import njit
+from numba import njit, prange
 
 from broker_free_sim.cost import coupling, keep_clear_of, swarm_cost_into
 from broker_free_sim.model import rollout_swarm_into
 from broker_free_sim.passing import with_ghosts
+from broker_free_sim.streams import SWARM_INIT, SWARM_MOVE, absorb, stream_key, uniform53, uniform_pair
 
 
 @dataclass
@@ -88,17 +100,40 @@ def inertia(generation: int, generations: int, w_start: float, w_end: float) -> 
     return w_start + (w_end - w_start) * (generation - 1) / (generations - 1)
 
 
-def initial_swarm(seeds, lo, hi, particles: int, rng: np.random.Generator) -> SwarmState:
-    """Seeds (own warm start first, then neighbours' bests), the rest uniform in the bounds.
+@njit(cache=True)
+def uniform_positions_into(x, lo, hi, key):
+    """x (D, P) uniform in [lo, hi] per dimension, particle p of dimension i from draw
+    i P + p of the stream `key` (53-bit uniforms: lo + (hi - lo) u)."""
+    d, n = x.shape
+    for i in range(d):
+        low, span = lo[i], hi[i] - lo[i]
+        for p in range(n):
+            x[i, p] = low + span * uniform53(absorb(key, i * n + p))
 
-    The same uniform draws are made whatever the number of seeds, so a robot's random
-    stream does not depend on how many neighbours it has. Velocities start at zero.
-    """
-    d = lo.shape[0]
-    x = rng.uniform(lo[:, None], hi[:, None], size=(d, particles))
-    for i, s in enumerate(seeds[:particles]):
+
+def initial_swarm_into(state: SwarmState, seeds, lo, hi, key) -> None:
+    """Seeds (own warm start first, then neighbours' bests), the rest uniform in the bounds,
+    into the swarm's own arrays; velocities zero, personal bests not yet evaluated.
+
+    Every particle's uniform draw is made whatever the number of seeds (a seed then takes
+    its place), so a robot's swarm does not depend on how many neighbours it has."""
+    x = state.x
+    uniform_positions_into(x, lo, hi, key)
+    for i, s in enumerate(seeds[:x.shape[1]]):
         x[:, i] = np.clip(s, lo, hi)
-    return SwarmState(x, np.zeros((d, particles)), x.copy(), np.full(particles, np.inf))
+    state.v[:] = 0.0
+    state.pbest[:] = x
+    state.pbest_cost[:] = np.inf
+    state.best = 0
+
+
+def initial_swarm(seeds, lo, hi, particles: int, key) -> SwarmState:
+    """A new swarm of `particles` (initial_swarm_into), its uniform particles from the stream `key`."""
+    d = lo.shape[0]
+    state = SwarmState(np.empty((d, particles)), np.zeros((d, particles)), np.empty((d, particles)),
+                       np.full(particles, np.inf))
+    initial_swarm_into(state, seeds, lo, hi, key)
+    return state
 
 
 @njit(cache=True)
@@ -117,15 +152,16 @@ def _update_bests(x, pbest, pbest_cost, costs, best):
 
 
 @njit(cache=True)
-def _move(x, v, pbest, best, w, c1, c2, lo, hi, vmax, r):
-    """eq. 3 then eq. 2, r1 = r[0], r2 = r[1] (each (D, P)); velocities clamped to vmax,
-    positions clipped to [lo, hi]."""
+def _move(x, v, pbest, best, w, c1, c2, lo, hi, vmax, key):
+    """eq. 3 then eq. 2, r1 and r2 of particle p in dimension i the two halves of draw
+    i P + p of the stream `key`; velocities clamped to vmax, positions clipped to [lo, hi]."""
     d, n = x.shape
     for i in range(d):
         low, high, limit, gb = lo[i], hi[i], vmax[i], pbest[i, best]
         for p in range(n):
+            r1, r2 = uniform_pair(absorb(key, i * n + p))
             xp = x[i, p]
-            vel = w * v[i, p] + c1 * r[0, i, p] * (pbest[i, p] - xp) + c2 * r[1, i, p] * (gb - xp)
+            vel = w * v[i, p] + c1 * r1 * (pbest[i, p] - xp) + c2 * r2 * (gb - xp)
             vel = min(max(vel, -limit), limit)
             v[i, p] = vel
             x[i, p] = min(max(xp + vel, low), high)
@@ -150,8 +186,9 @@ def update_bests(state: SwarmState, costs) -> None:
     state.best = _update_bests(state.x, state.pbest, state.pbest_cost, np.asarray(costs, float), state.best)
 
 
-def move(state: SwarmState, w: float, c1: float, c2: float, b: Bounds, r: np.ndarray) -> None:
-    _move(state.x, state.v, state.pbest, state.best, w, c1, c2, b.lo, b.hi, b.vmax, r)
+def move(state: SwarmState, w: float, c1: float, c2: float, b: Bounds, key) -> None:
+    """The move (eq. 3, eq. 2) with r1, r2 from the stream `key` (streams.key(seed, SWARM_MOVE, ...))."""
+    _move(state.x, state.v, state.pbest, state.best, w, c1, c2, b.lo, b.hi, b.vmax, np.uint64(key))
 
 
 @njit(cache=True)
@@ -175,7 +212,7 @@ def neighbour_states(poses, plans, shifts, dt, n_states):
     return out
 
 
-@njit(cache=True, inline="always")  # inlined into generation
+@njit(cache=True, inline="always")  # inlined into team_generation
 def cost_context(pose, ref, nb_poses, nb_plans, nb_shifts, nb_offsets, sensed, sensed_nb, keep_clear_weights, passing,
                  dt, P, Q):
     """What robot j's J_j is made of besides its own plan, from the neighbours' plans held:
@@ -195,22 +232,30 @@ def cost_context(pose, ref, nb_poses, nb_plans, nb_shifts, nb_offsets, sensed, s
     return coupling_terms, avoided
 
 
-class GenerationInputs(NamedTuple):
-    """`generation`'s inputs that stay the same objects through a control step (the swarm's
-    arrays and the neighbours' change in place), by name: its parameters after best, w and
-    do_move, in its order."""
+class TeamInputs(NamedTuple):
+    """`team_generation`'s inputs that stay the same objects through a control step (the
+    swarms' arrays and the neighbours' change in place), by name: its parameters after
+    which, generation, w and do_move, in its order. Arrays of the team's R robots stack
+    on a first axis; the neighbours' slots and the sensed robots' tracks are tables with
+    robot r's rows in ptr[r]:ptr[r + 1]."""
 
-    x: np.ndarray  # the swarm (SwarmState), each (D, P) but the costs (P,)
+    seed: np.uint64  # the run's seed: the draws' streams (broker_free_sim/streams.py)
+    tick: int  # the control step
+    robots: np.ndarray  # (R,) each robot's id
+    best: np.ndarray  # (R,) each swarm's global best's column
+    x: np.ndarray  # (R, D, P) the swarms (SwarmState), each (D, P) but the costs (R, P)
     v: np.ndarray
     pbest: np.ndarray
     pbest_cost: np.ndarray
-    pose: np.ndarray  # (3,) where the plans start
-    ref: np.ndarray  # (N, 3) the reference over the horizon
-    offset: np.ndarray  # (2,) the robot's slot
-    nb_poses: np.ndarray  # the neighbours and the robots sensed: cost_context's
+    pose: np.ndarray  # (R, 3) where the plans start
+    ref: np.ndarray  # (R, N, 3) the reference over the horizon
+    offset: np.ndarray  # (R, 2) the robots' slots
+    nb_ptr: np.ndarray  # (R + 1,) the neighbours' slots of robot r: nb_ptr[r]:nb_ptr[r + 1]
+    nb_poses: np.ndarray  # the neighbours held, by slot: cost_context's
     nb_plans: np.ndarray
     nb_shifts: np.ndarray
     nb_offsets: np.ndarray
+    sensed_ptr: np.ndarray  # (R + 1,) the robots robot r senses: sensed_ptr[r]:sensed_ptr[r + 1]
     sensed: np.ndarray
     sensed_nb: np.ndarray
     obstacles: np.ndarray  # safety.Safety.kernel_obstacles()
@@ -224,28 +269,47 @@ class GenerationInputs(NamedTuple):
     lo: np.ndarray  # (D,) the bounds and the velocity limit (Bounds)
     hi: np.ndarray
     vmax: np.ndarray
-    r: np.ndarray  # (2, D, P) the draws r1, r2, drawn anew before each generation
+    costs: np.ndarray  # (R, G) out: the global best's cost after each generation
+    spreads: np.ndarray  # (R, G) out: the spread of the positions each generation evaluated
 
 
-@njit(cache=True, nogil=True)  # Zenoh's receive thread may run while a generation computes
-def generation(best, w, do_move, x, v, pbest, pbest_cost, pose, ref, offset, nb_poses, nb_plans, nb_shifts, nb_offsets,
-               sensed, sensed_nb, obstacles, keep_clear_weights, passing, dt, P, Q, c1, c2, lo, hi, vmax, r):
-    """One generation l: evaluate against the neighbours' bests of l-1, update bests, move.
-
-    best: the swarm's global best's column; w: the move's inertia; do_move: whether to move
-    (not after the last generation); the rest: GenerationInputs. Returns the spread of the
-    positions evaluated, the global best's cost and its column.
-    """
-    coupling_terms, avoided = cost_context(pose=pose, ref=ref, nb_poses=nb_poses, nb_plans=nb_plans,
-                                           nb_shifts=nb_shifts, nb_offsets=nb_offsets, sensed=sensed,
-                                           sensed_nb=sensed_nb, keep_clear_weights=keep_clear_weights,
-                                           passing=passing, dt=dt, P=P, Q=Q)
-    costs = np.empty(x.shape[1])
-    swarm_cost_into(pose=pose, plans=x, dt=dt, ref=ref, offset=offset, coupling_terms=coupling_terms, avoided=avoided,
-                    obstacles=obstacles, keep_clear_weights=keep_clear_weights, out=costs)
-    spread = _spread(x)
-    best = _update_bests(x, pbest, pbest_cost, costs, best)
+@njit(cache=True, nogil=True)
+def robot_generation(r, g, w, do_move, seed, tick, robots, best, x, v, pbest, pbest_cost, pose, ref, offset, nb_ptr,
+                     nb_poses, nb_plans, nb_shifts, nb_offsets, sensed_ptr, sensed, sensed_nb, obstacles,
+                     keep_clear_weights, passing, dt, P, Q, c1, c2, lo, hi, vmax, costs, spreads):
+    """Generation g of robot r (the team's index): evaluate its swarm against the
+    neighbours' bests it holds, update its bests and, if do_move, move it."""
+    a, b = nb_ptr[r], nb_ptr[r + 1]
+    s, e = sensed_ptr[r], sensed_ptr[r + 1]
+    coupling_terms, avoided = cost_context(pose[r], ref[r], nb_poses[a:b], nb_plans[a:b], nb_shifts[a:b],
+                                           nb_offsets[a:b], sensed[s:e], sensed_nb[s:e], keep_clear_weights, passing,
+                                           dt, P, Q)
+    xr = x[r]
+    evaluated = np.empty(xr.shape[1])
+    swarm_cost_into(pose[r], xr, dt, ref[r], offset[r], coupling_terms, avoided, obstacles, keep_clear_weights,
+                    evaluated)
+    spreads[r, g - 1] = _spread(xr)
+    best[r] = _update_bests(xr, pbest[r], pbest_cost[r], evaluated, best[r])
+    costs[r, g - 1] = pbest_cost[r, best[r]]
     if do_move:
-        _move(x=x, v=v, pbest=pbest, best=best, w=w, c1=c1, c2=c2, lo=lo, hi=hi, vmax=vmax, r=r)
-    return spread, pbest_cost[best], best
+        _move(xr, v[r], pbest[r], best[r], w, c1, c2, lo, hi, vmax,
+              stream_key(seed, np.uint64(SWARM_MOVE), np.uint64(robots[r]), np.uint64(tick), np.uint64(g)))
 
+
+@njit(cache=True, nogil=True, parallel=True)
+def team_generation(which, generation, w, do_move, *inputs):
+    """One generation of each robot in `which` (team indices), over the machine's threads:
+    robot which[t] runs generation[t] with inertia w[t], moving if do_move[t]. inputs:
+    TeamInputs."""
+    for t in prange(which.shape[0]):
+        robot_generation(which[t], generation[t], w[t], do_move[t], *inputs)
+
+
+@njit(cache=True, nogil=True)
+def robot_generations(which, generation, w, do_move, *inputs):
+    """team_generation in the calling thread: for one robot, or a process that leaves the
+    other cores to other processes. Each robot's arithmetic is the same in both (no
+    fastmath: nothing is reassociated), so a robot gives the same bits whichever runs it
+    (tests/test_team.py)."""
+    for t in range(which.shape[0]):
+        robot_generation(which[t], generation[t], w[t], do_move[t], *inputs)

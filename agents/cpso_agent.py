@@ -4,6 +4,11 @@ Each round is one PSO generation (agents/cpso.py): the swarm is evaluated agains
 neighbours' bests held (2.1.2), its personal and global bests updated, and it moves; the
 global best goes to the neighbours. The swarm starts from the robot's warm start, the
 neighbours' bests (2.1.1, `swarm.neighbour_seeds`) and uniform particles.
+
+A robot's swarm lives in its row of a team's `CPSOArrays`, so that a process holding many
+robots runs one generation of all of them in one compiled call (agents/team.py
+CPSOTeam); alone (a replayed life, a test) it has arrays of its own and runs its rounds
+one call each, through the same kernel.
 """
 
 from __future__ import annotations
@@ -11,48 +16,94 @@ from __future__ import annotations
 import numpy as np
 
 from agents import cpso
-from agents.controller import DistributedController
+from agents.controller import DistributedController, StepArrays
+from broker_free_sim import streams
 from broker_free_sim.model import rollout, shift_plan
 
 
+class CPSOArrays(StepArrays):
+    """A team's arrays (StepArrays) and its robots' swarms, stacked: robot r's swarm is
+    x[r], v[r], pbest[r] (D, P), pbest_cost[r] (P,) and best[r]; its generations' costs
+    and spreads are costs[r], spreads[r] (G,); the robots it senses this step, gathered
+    from every robot's own (`gather_sensed`), sensed[sensed_ptr[r]:sensed_ptr[r + 1]]."""
+
+    def __init__(self, scenario, robots):
+        super().__init__(scenario, robots)
+        sc, m = scenario, len(self.robots)
+        d, p, g = self.nb_plans.shape[1], sc.swarm.particles, max(sc.rounds, 1)
+        self.x, self.v, self.pbest = np.zeros((m, d, p)), np.zeros((m, d, p)), np.zeros((m, d, p))
+        self.pbest_cost = np.full((m, p), np.inf)
+        self.best = np.zeros(m, np.int64)
+        self.costs, self.spreads = np.zeros((m, g)), np.zeros((m, g))
+        self.sensed_ptr = np.zeros(m + 1, np.int64)
+        self.sensed = np.zeros((0, sc.mpc.horizon, 2))
+        self.sensed_nb = np.zeros(0, np.int64)
+        self.inertia = np.array([cpso.inertia(k, sc.swarm.generations, sc.swarm.inertia_start, sc.swarm.inertia_end)
+                                 for k in range(1, sc.rounds + 1)])
+
+    def gather_sensed(self, controllers) -> None:
+        """The table of sensed robots' tracks from each robot's own (DistributedController.sense)."""
+        tracks = [c.sensed for c in controllers]
+        self.sensed_ptr[1:] = np.cumsum([len(t) for t in tracks])
+        if self.sensed_ptr[-1] or len(self.sensed):
+            self.sensed = np.ascontiguousarray(np.concatenate(tracks)) if tracks else self.sensed[:0]
+            self.sensed_nb = np.concatenate([c.sensed_nb for c in controllers]).astype(np.int64)
+
+    def inputs(self, controller: "CPSOAgent", tick: int) -> cpso.TeamInputs:
+        """The kernel's inputs for this step (the arrays themselves, changed in place), with
+        the parameters every robot of the team shares, taken from `controller`."""
+        c, b, sw = controller, controller.bounds, self.scenario.swarm
+        return cpso.TeamInputs(
+            seed=np.uint64(self.scenario.seed), tick=tick, robots=self.robots, best=self.best, x=self.x, v=self.v,
+            pbest=self.pbest, pbest_cost=self.pbest_cost, pose=self.pose, ref=self.ref, offset=self.offset,
+            nb_ptr=self.nb_ptr, nb_poses=self.nb_poses, nb_plans=self.nb_plans, nb_shifts=self.nb_shifts,
+            nb_offsets=self.nb_offsets, sensed_ptr=self.sensed_ptr, sensed=self.sensed, sensed_nb=self.sensed_nb,
+            obstacles=c.obstacles, keep_clear_weights=c.keep_clear_weights, passing=c.passing,
+            dt=self.scenario.mpc.prediction_dt, P=c.P, Q=c.Q, c1=sw.c1, c2=sw.c2, lo=b.lo, hi=b.hi, vmax=b.vmax,
+            costs=self.costs, spreads=self.spreads)
+
+    def gbest(self, r: int) -> np.ndarray:
+        return self.pbest[r, :, self.best[r]].copy()
+
+    def gbest_cost(self, r: int) -> float:
+        return float(self.pbest_cost[r, self.best[r]])
+
+
 class CPSOAgent(DistributedController):
-    def __init__(self, scenario, robot: int):
-        super().__init__(scenario, robot)
-        sw = scenario.swarm
-        # an anytime swarm does not plan for a budget stop: its inertia falls as over all G generations
-        self.inertia = [cpso.inertia(g, sw.generations, sw.inertia_start, sw.inertia_end)
-                        for g in range(1, sw.generations + 1)]  # floats: a numpy scalar costs more to pass
-        self.swarm: cpso.SwarmState | None = None
-        self._r = np.empty(0)
+    Arrays = CPSOArrays
+
+    def __init__(self, scenario, robot: int, arrays: CPSOArrays | None = None, index: int = 0):
+        super().__init__(scenario, robot, arrays, index)
+        r = index
+        self.swarm = cpso.SwarmState(self.arrays.x[r], self.arrays.v[r], self.arrays.pbest[r],
+                                     self.arrays.pbest_cost[r])  # views; its best is arrays.best[r]
+        self._which = np.array([r], np.int64)  # a lone robot's rounds: the kernel called for it alone
+        self._inputs: cpso.TeamInputs | None = None
 
     def begin(self, tick, warm) -> None:
-        b = self.bounds
+        a, r = self.arrays, self.index
         if tick == 0 and self.scenario.swarm.first_step == "random":
             seeds = []  # every particle drawn: no plan of before to seed with
         else:
             seeds = [warm] + self.neighbour_seeds(tick)
-        self.swarm = cpso.initial_swarm(seeds, b.lo, b.hi, self.scenario.swarm.particles, self.rng)
-        self._r = np.empty((2,) + self.swarm.x.shape)
-        s, sw = self.swarm, self.scenario.swarm
-        # the kernel's inputs that stay the same objects through the step, gathered once by name
-        self._inputs = cpso.GenerationInputs(x=s.x, v=s.v, pbest=s.pbest, pbest_cost=s.pbest_cost, offset=self.offset,
-                                             obstacles=self.obstacles, c1=sw.c1, c2=sw.c2, lo=b.lo, hi=b.hi,
-                                             vmax=b.vmax, r=self._r, **self.cost_context_inputs())
+        key = streams.key(self.scenario.seed, streams.SWARM_INIT, self.robot, tick)
+        cpso.initial_swarm_into(self.swarm, seeds, self.bounds.lo, self.bounds.hi, key)
+        a.best[r] = 0
 
     def round(self, g: int, last: int) -> tuple[float, float]:
-        """Generation g: evaluate, update the bests, move (not after the last)."""
-        s = self.swarm
-        self.rng.random(out=self._r)  # r1, r2 per particle and dimension (eq. 3)
-        spread, cost, s.best = cpso.generation(s.best, self.inertia[g - 1], g < last, *self._inputs)
-        return cost, spread
+        """Generation g alone: evaluate, update the bests, move (not after the last)."""
+        a, r = self.arrays, self.index
+        if g == 1 or self._inputs is None or self._inputs.tick != self.tick:
+            a.gather_sensed([self])
+            self._inputs = a.inputs(self, self.tick)
+        cpso.robot_generations(self._which, np.array([g]), a.inertia[g - 1:g], np.array([g < last]), *self._inputs)
+        return a.costs[r, g - 1], a.spreads[r, g - 1]
 
     def plan_now(self) -> tuple[np.ndarray, float]:
-        return self.swarm.gbest, self.swarm.gbest_cost
+        return self.arrays.gbest(self.index), self.arrays.gbest_cost(self.index)
 
     def endpoints(self) -> np.ndarray:
         """Where the swarm's particles end the horizon (the recording draws them)."""
-        if self.swarm is None:
-            return np.zeros((0, 2))
         return rollout(self._pose, self.swarm.positions(), self.scenario.mpc.prediction_dt)[:, -1, :2]
 
     def neighbour_seeds(self, tick: int) -> list[np.ndarray]:
@@ -61,7 +112,7 @@ class CPSOAgent(DistributedController):
         to this tick as a warm start is (in lockstep, its warm start of this tick); "current",
         only those of this tick; "none"."""
         rule = self.scenario.swarm.neighbour_seeds
-        held = [(k, t) for k, (t, _) in enumerate(self.nb_stamp) if t >= 0 and self.nb_shifts[k] >= 0]
+        held = [(k, int(t)) for k, t in enumerate(self.nb_stamp[:, 0]) if t >= 0 and self.nb_shifts[k] >= 0]
         if rule == "newest":
             return [shift_plan(self.nb_plans[k], int(self.nb_shifts[k])) for k, _ in held]
-        return [self.nb_plans[k] for k, t in held if t == tick] if rule == "current" else []
+        return [self.nb_plans[k].copy() for k, t in held if t == tick] if rule == "current" else []

@@ -22,6 +22,7 @@ from typing import Callable
 
 import msgpack
 import numpy as np
+from numba import njit
 
 from broker_free_sim.messages import KINDS, SCHEMA_VERSION, Best, Bool, Floats, Int, Ints, Plan, Pose, Real
 from broker_free_sim.validation import LIMITS
@@ -86,9 +87,21 @@ def encode(msg) -> bytes:
     return msgpack.packb(d)
 
 
-def _uint_size(n: int) -> int:
-    """The bytes msgpack writes a non-negative int in."""
+@njit(cache=True)
+def uint_size(n):
+    """The bytes msgpack writes a non-negative int in (compiled: a team's in-memory links
+    charge their bests' sizes in a kernel, agents/team.py)."""
     return 1 if n < 128 else 2 if n < 256 else 3 if n < 65536 else 5 if n < 4294967296 else 9
+
+
+_uint_size = uint_size.py_func  # the same rule from Python, without a call into numba
+
+
+def best_size_base(plan_len: int) -> int:
+    """wire_size of a Best with a plan of `plan_len` less the sizes of its ints (robot,
+    tick, generation, seq): what every best of the run costs besides them."""
+    probe = Best(0, 0, 0, np.zeros(3), np.zeros(plan_len), 0.0, False, 0)
+    return wire_size(probe) - 4
 
 
 _INT_FIELDS = {cls: tuple(name for name, s in specs if type(s) is Int) for cls, specs in _FIELDS.items()}

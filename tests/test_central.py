@@ -183,7 +183,7 @@ def test_central_pso_step_keeps_the_cpso_budget_and_improves_on_its_warm_start(m
 
     monkeypatch.setattr(central, "joint_swarm_costs", counting)
     previous = random_plans(pr, np.random.default_rng(10), 0.05)
-    res = central.central_pso_step(pr, previous, np.random.default_rng(11), swarm)
+    res = central.central_pso_step(pr, previous, 11, 4, swarm)
     assert len(counted) == swarm.generations  # one batched call per generation
     assert sum(counted) == res.rollouts == pr.robots * swarm.particles * swarm.generations
     warm_cost = problem.team_cost(pr, solvers.shift_joint(previous))
@@ -191,8 +191,10 @@ def test_central_pso_step_keeps_the_cpso_budget_and_improves_on_its_warm_start(m
     assert np.all(np.diff(res.history) <= 0) and res.cost == res.history[-1]
     assert res.cost == pytest.approx(problem.team_cost(pr, res.plans), rel=1e-12)
     assert np.all(res.plans.ravel() >= pr.lo) and np.all(res.plans.ravel() <= pr.hi)
-    again = central.central_pso_step(pr, previous, np.random.default_rng(11), swarm)
-    np.testing.assert_array_equal(res.plans, again.plans)  # all randomness from the generator
+    again = central.central_pso_step(pr, previous, 11, 4, swarm)
+    np.testing.assert_array_equal(res.plans, again.plans)  # all randomness from the run's streams
+    other = central.central_pso_step(pr, previous, 11, 5, swarm)  # another tick draws other particles
+    assert not np.array_equal(res.plans, other.plans)
 
 
 def test_gap_meter_gives_zero_for_the_optimum_and_positive_gaps_elsewhere():

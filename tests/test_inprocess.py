@@ -64,12 +64,14 @@ def test_ring_scenario_runs_with_named_pattern(tmp_path):
 
 def test_paper_scenario_gives_its_pinned_figures(tmp_path):
     """Paper section 3.4, full swarm, 60 s, seed 0: the deterministic figures of this
-    implementation (e_F falls from 0.2121 m). A change to the method moves them."""
+    implementation, numerics version 2 (broker_free_sim/streams.py; e_F falls from 0.2121 m).
+    A change to the method or its draws moves them. Seed 0 is one draw: over seeds 0-39,
+    e_T 0.0066 +- 0.0005 m and e_F 0.0204 +- 0.0005 m (docs/numerics.md)."""
     result, _ = run(tmp_path, "paper", duration=60.0, **{"swarm.particles": 100, "swarm.generations": 100})
     te, fe = result["tracking_error"], result["formation_error"]
     assert abs(fe["initial"] - 0.21213203435596428) < 1e-15
-    for got, pinned in ((te["mean_last_half"], 0.0073722679955747624), (fe["mean_last_half"], 0.026569464401258434),
-                        (fe["final"], 0.022357547172671976), (te["max"], 0.02717137688411931)):
+    for got, pinned in ((te["mean_last_half"], 0.010849519439639698), (fe["mean_last_half"], 0.016070560874945735),
+                        (fe["final"], 0.013495648686763406), (te["max"], 0.11289136661957326)):
         assert abs(got - pinned) <= 1e-6 * pinned, (got, pinned)
 
 

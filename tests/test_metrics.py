@@ -87,13 +87,20 @@ def test_distributed_run_with_an_exchange_period_equals_inprocess(tmp_path):
 
 
 def prediction_error(tmp_path, name, **ov) -> float:
-    sc = scenario.load("paper_tuned", {"duration": 5.0, "swarm.particles": 30, "swarm.generations": 30, **ov})
-    return run_inprocess(sc, tmp_path / name, quiet=True, plots=False)["prediction_error"]["mean_last_half"]
+    """The mean over seeds 0-3 of the prediction error's mean over the second half (one
+    seed's spreads by 10x: 0.6-6e-5 m with every best exchanged, over seeds 0-5)."""
+    errors = []
+    for seed in range(4):
+        sc = scenario.load("paper_tuned", {"duration": 5.0, "swarm.particles": 30, "swarm.generations": 30,
+                                           "seed": seed, **ov})
+        result = run_inprocess(sc, tmp_path / f"{name}-{seed}", quiet=True, plots=False)
+        errors.append(result["prediction_error"]["mean_last_half"])
+    return float(np.mean(errors))
 
 
 def test_prediction_error_rises_with_drops_and_with_the_exchange_period(tmp_path):
-    """Measured (seeds 0, 1): 2.5-2.9e-5 m with every best exchanged; 2.4-3.6e-4 m with
-    K = 10; 6.9-8.2e-4 m with 90 % of them lost (28x)."""
+    """Measured (means over seeds 0-3): 3.0e-5 m with every best exchanged; 1.3e-4 m with
+    K = 10 (4x); 7.6e-4 m with 90 % of them lost (25x)."""
     every = prediction_error(tmp_path, "k1")
     assert prediction_error(tmp_path, "k10", **{"swarm.exchange_every": 10}) > 3 * every
     assert prediction_error(tmp_path, "d90", **{"network.faults.drop": 0.9}) > 10 * every
