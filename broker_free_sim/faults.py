@@ -470,7 +470,19 @@ class FailureSchedule:
 
     def __init__(self, network):
         self.pending = sorted([(t, "kill", j) for j, t in network.kill] + [(t, "restart", j) for j, t in network.restart])
+        self.schedule = tuple(self.pending)
         self.events: list[dict] = []
+
+    def down_at(self, robot: int, t: float) -> bool:
+        """Whether robot's agent is down at simulated time t by the schedule: the kills and
+        restarts due by then, in the order `run` carries them out, leave it killed."""
+        down = False
+        for when, what, j in self.schedule:
+            if when > t + 1e-9:
+                break
+            if j == robot:
+                down = what == "kill"
+        return down
 
     def run(self, tick: int, t: float, act) -> None:
         """Carry out what is due by time t: act("kill" | "restart", robot) -> whether it happened."""

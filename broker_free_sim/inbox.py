@@ -52,10 +52,15 @@ class Sender:
 
 
 class Inbox:
-    def __init__(self, robot: int, neighbours, timing, faults=None, staleness=None):
+    def __init__(self, robot: int, neighbours, timing, faults=None, staleness=None, since_tick: int = 0):
         """timing: the run's `timing.Timing`; faults: a FaultModel, or None for perfect links;
-        staleness: a recorded network's receive rule (staleness.RecordedStaleness), or None."""
+        staleness: a recorded network's receive rule (staleness.RecordedStaleness), or None;
+        since_tick: the tick the agent starts at (a restarted agent hears nothing sent before
+        it came back: a best of an earlier tick that comes off the transport after it is
+        not offered)."""
         self.robot = robot
+        self.since_tick = since_tick
+        self.until_tick = None  # a killed agent's: it hears nothing sent from that tick on
         self.neighbours = tuple(neighbours)
         self.index = {i: k for k, i in enumerate(self.neighbours)}
         self.timing, self.faults, self.staleness = timing, faults, staleness
@@ -70,7 +75,7 @@ class Inbox:
     def offer(self, msg: Best, size: int, sent_at: int) -> None:
         """A best comes off the transport: decide its fate and when it arrives."""
         k = self.index.get(msg.robot)
-        if k is None:
+        if k is None or msg.tick < self.since_tick or (self.until_tick is not None and msg.tick >= self.until_tick):
             return
         sender = self.senders[k]
         stamp = (msg.tick, msg.generation)

@@ -83,6 +83,9 @@ class Network:
     # A recorded run's folder: its per-link staleness is the sync exchange's receive rule
     # (broker_free_sim/staleness.py, runtime/link_trace.py); "": none.
     link_trace: str = ""
+    # The distributed runtime's agent processes hold this many robots each, in blocks of
+    # consecutive ids (runtime/groups.py); the run is the same for every value.
+    agents_per_process: int = 1
 
     def tick_period(self, dt: float) -> float:
         """Wall seconds between plant ticks in realtime mode."""
@@ -435,6 +438,7 @@ def _network(t: Table, count: int, dt: float) -> Network:
         kill=_agent_events(t, "kill", count),
         restart=_agent_events(t, "restart", count),
         link_trace=t.string("link_trace", d.link_trace),
+        agents_per_process=t.number("agents_per_process", d.agents_per_process, lo=1, integer=True),
     )
     if network.link_trace:
         if mode != "sync":

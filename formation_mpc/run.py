@@ -153,7 +153,8 @@ def make_credentials(parser, args, sc) -> int:
     if not args.run_id:
         parser.error("--make-credentials needs --run-id (the id every role of the run will use)")
     args.make_credentials.mkdir(parents=True, exist_ok=True)
-    roles = credentials.roles(sc.robots)
+    from runtime.groups import groups_of
+    roles = credentials.roles(sc.robots, groups=groups_of(sc))
     for role, c in certificates.make(args.run_id, roles).items():
         c.save(args.make_credentials / credentials.credentials_file(role))
     print(f"{parser.prog}: credentials of run {args.run_id} for {', '.join(roles)} in {args.make_credentials}/ "
@@ -223,9 +224,10 @@ def inprocess_main(parser, sc, out: Path, quiet: bool, record, bag: Path | None 
 
 
 def run_one_role(parser, args, sc, out: Path, record) -> int:
+    from runtime.groups import groups_of
     from runtime.roles import parse_role, role_main, role_options
     try:
-        parse_role(args.role, sc.robots)
+        parse_role(args.role, groups_of(sc))
     except ValueError as e:
         parser.error(str(e))
     if not args.run_id:

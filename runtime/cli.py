@@ -64,7 +64,7 @@ def file_path(text: str) -> str:
 FAULTS = "communication faults (robot-to-robot links; seeded, reproducible)"
 SAFETY = "safety (bodies, obstacles, keeping clear)"
 PLANT = "the plant's imperfections (seeded by run seed, robot and tick; off by default)"
-FAILURES = "agent failures and real time (distributed runtime)"
+FAILURES = "agent processes, failures and real time (distributed runtime)"
 FLAGS = (
     Flag("duration", "duration", "simulated seconds", metavar="S"),
     Flag("controller", "controller", "; ".join(f"{name}: {reg.help}" for name, reg in REGISTRY.items()), str,
@@ -147,10 +147,15 @@ FLAGS = (
     Flag("partition", "network.faults.partitions", "cut links between groups in a time window, e.g. "
          "'0,1|2@10-20' (robots {0,1} and {2} for 10 <= t < 20 s); repeatable, replaces the scenario's",
          str, "SPEC", repeat=True, group=FAULTS),
-    Flag("kill", "network.kill", "SIGKILL robot ROBOT's agent at simulated time T s (repeatable)", str,
+    Flag("kill", "network.kill", "kill robot ROBOT's agent at simulated time T s (repeatable): SIGKILL its "
+         "process, or, in a process of several agents, stop it there while the others go on", str,
          "ROBOT@T", repeat=True, group=FAILURES),
     Flag("restart", "network.restart", "start robot ROBOT's agent again at simulated time T s (repeatable)",
          str, "ROBOT@T", repeat=True, group=FAILURES),
+    Flag("agents-per-process", "network.agents_per_process", "distributed runtime: K robots' agents in each "
+         "process, robots 0..K-1 in the first (default 1: a process per robot); a process runs its robots' "
+         "generations in one compiled call and their links to each other in memory, and the run is the same "
+         "for every K", int, "K", group=FAILURES),
     Flag("link-trace", "network.link_trace", "sync mode under a recorded run's network: at each round a robot may "
          "use a neighbour's newest best no younger than the age of the plan it held from that neighbour at that "
          "moment of RUN_DIR's run (its trace); any seed or controller, equal in both runtimes", str, "RUN_DIR",

@@ -2,12 +2,13 @@
 the Zenoh access-control rules that bind a role to its own keys.
 
 Every run has its own certificate authority, made in memory when the run is launched;
-each role (plant, logger, agent:<j>) gets a certificate whose common name is the role,
+each role (plant, logger, agent:<j> or agents:<first>-<last>: runtime/groups.py) gets a certificate whose common name is the role,
 signed by it, and the authority's key is thrown away, so no other certificate can ever
 be made for the run. Peers talk mutual TLS: a process without a certificate of the run
 cannot open a session with any peer. Every peer applies the same access-control rules,
 deny by default, to what comes in from each certificate's common name: agent j may put
-only best/j, control/j and telemetry/j and declare only its liveliness tokens; the plant
+only best/j, control/j and telemetry/j and declare only its liveliness tokens (a process of
+several agents: those of each of its robots); the plant
 only state/* and record; the logger nothing but its tokens; each may subscribe only to
 what its role reads.
 
@@ -31,6 +32,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from runtime import liveliness
+from runtime.groups import agent_groups, agent_roles, robots_of
 
 
 class CredentialsError(ValueError):
@@ -92,8 +94,11 @@ class Credentials:
         return cls(run_id, role, raw["ca"].encode(), raw["certificate"].encode(), raw["key"].encode())
 
 
-def roles(robots: int, logger: bool = True) -> list[str]:
-    return ["plant"] + [f"agent:{j}" for j in range(robots)] + (["logger"] if logger else [])
+def roles(robots: int, logger: bool = True, groups=None) -> list[str]:
+    """The run's roles: the plant, its agent processes (runtime/groups.py; default one per
+    robot), the logger."""
+    groups = agent_groups(robots) if groups is None else groups
+    return ["plant"] + agent_roles(groups) + (["logger"] if logger else [])
 
 
 def credentials_file(role: str) -> str:
@@ -105,19 +110,23 @@ def credentials_file(role: str) -> str:
 
 
 def role_keys(role: str, neighbours) -> tuple[list[str], list[str], list[str]]:
-    """(keys it may put, keys it may subscribe to, liveliness tokens it may declare), run-relative."""
+    """(keys it may put, keys it may subscribe to, liveliness tokens it may declare), run-relative.
+    An agent process's are those of each robot it holds; it subscribes to the bests of the
+    neighbours it does not hold (its own robots' go from one to the other in memory)."""
     if role == liveliness.PLANT:
-        puts, subs, name = [f"state/{j}" for j in range(len(neighbours))] + ["record"], ["control/*", "telemetry/*"], role
+        puts, subs, names = [f"state/{j}" for j in range(len(neighbours))] + ["record"], ["control/*", "telemetry/*"], [role]
     elif role == liveliness.LOGGER:
-        puts, subs, name = [], ["state/*", "control/*", "telemetry/*", "record"], role
+        puts, subs, names = [], ["state/*", "control/*", "telemetry/*", "record"], [role]
     else:
-        j = int(role.split(":")[1])
-        puts = [f"best/{j}", f"control/{j}", f"telemetry/{j}"]
-        subs, name = [f"state/{j}"] + [f"best/{i}" for i in neighbours[j]], liveliness.agent(j)
-    return puts, subs, [liveliness.key(name), liveliness.key(liveliness.ready(name))]
+        robots = robots_of(role)
+        puts = [f"{topic}/{j}" for j in robots for topic in ("best", "control", "telemetry")]
+        outside = sorted({i for j in robots for i in neighbours[j]} - set(robots))
+        subs = [f"state/{j}" for j in robots] + [f"best/{i}" for i in outside]
+        names = [liveliness.agent(j) for j in robots] + ([liveliness.process(role)] if len(robots) > 1 else [])
+    return puts, subs, [liveliness.key(n) for name in names for n in (name, liveliness.ready(name))]
 
 
-def access_control(run_id: str, neighbours) -> dict:
+def access_control(run_id: str, neighbours, groups=None) -> dict:
     """Zenoh's access_control section, deny by default, the same in every peer of the run.
 
     Checked where a message comes in (ingress) against the sender's certificate name:
@@ -126,7 +135,7 @@ def access_control(run_id: str, neighbours) -> dict:
     """
     p = f"cpso/{run_id}/"
     rules, subjects, policies = [], [], []
-    for n, role in enumerate(roles(len(neighbours))):
+    for n, role in enumerate(roles(len(neighbours), groups=groups)):
         puts, subs, tokens = role_keys(role, neighbours)
         mine = []
 

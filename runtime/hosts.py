@@ -38,6 +38,7 @@ from pathlib import Path
 from runtime import cli, topology
 from runtime.credentials import credentials_file
 from runtime.credentials import roles as roles_of_run
+from runtime.groups import agent_groups, groups_of
 from runtime.roles import parse_role
 
 DEFAULT_PORT = 7447
@@ -75,8 +76,9 @@ class Placement:
 # ---------------------------------------------------------------- reading the hosts file
 
 
-def load(path: Path, robots: int) -> list[Host]:
-    """The hosts of a hosts file, checked against a scenario of `robots` robots."""
+def load(path: Path, robots: int, groups=None) -> list[Host]:
+    """The hosts of a hosts file, checked against a scenario of `robots` robots held by the
+    agent processes `groups` (runtime/groups.py; default one per robot)."""
     path = Path(path)
     try:
         raw = tomllib.loads(path.read_text())
@@ -84,10 +86,12 @@ def load(path: Path, robots: int) -> list[Host]:
         raise HostsError(f"hosts file {path}: cannot read it ({e.strerror})") from None
     except tomllib.TOMLDecodeError as e:
         raise HostsError(f"hosts file {path}: not valid TOML ({e})") from None
-    return parse(raw, robots, str(path))
+    return parse(raw, robots, str(path), groups)
 
 
-def parse(raw: dict, robots: int, where: str = "hosts file") -> list[Host]:
+def parse(raw: dict, robots: int, where: str = "hosts file", groups=None) -> list[Host]:
+    groups = agent_groups(robots) if groups is None else groups
+
     def bad(field: str, problem: str):
         return HostsError(f"{where}: {field}: {problem}")
 
@@ -117,10 +121,11 @@ def parse(raw: dict, robots: int, where: str = "hosts file") -> list[Host]:
             raise bad(f"{field}.address", f"got {address!r}, expected an IP address or a host name")
         roles = t["roles"]
         if not isinstance(roles, list) or not roles or not all(isinstance(r, str) for r in roles):
-            raise bad(f"{field}.roles", "expected a non-empty list of roles: plant, logger, agent:<j>")
+            raise bad(f"{field}.roles", "expected a non-empty list of roles: plant, logger, agent:<j> "
+                      "(agents:<first>-<last> with --agents-per-process)")
         for role in roles:
             try:
-                parse_role(role, robots)
+                parse_role(role, groups)
             except ValueError as e:
                 raise bad(f"{field}.roles", str(e)) from None
             if role in placed:
@@ -134,7 +139,7 @@ def parse(raw: dict, robots: int, where: str = "hosts file") -> list[Host]:
                 raise bad(f"{field}.port", f"{address}:{p} is taken by host {ports[address, p]!r}")
             ports[address, p] = name
         hosts.append(Host(name, address, tuple(roles), port))
-    missing = [r for r in roles_of_run(robots, logger=False) if r not in placed]
+    missing = [r for r in roles_of_run(robots, logger=False, groups=groups) if r not in placed]
     if missing:
         raise bad("roles", f"{', '.join(missing)} placed on no host (every role but the logger must be)")
     return hosts
@@ -153,13 +158,14 @@ def endpoint(scheme: str, address: str, port: int) -> str:
     return f"{scheme}/{host}:{port}"
 
 
-def place(hosts: list[Host], neighbours, scheme: str = "tls") -> list[Placement]:
+def place(hosts: list[Host], neighbours, scheme: str = "tls", groups=None) -> list[Placement]:
     """Every role with its endpoint; in the file's order each connects to the roles before
-    it that it links to (runtime/topology.py, for the graph `neighbours`)."""
+    it that it links to (runtime/topology.py, for the graph `neighbours` and the agent
+    processes `groups`)."""
     logger = any("logger" in h.roles for h in hosts)
     listen = {role: endpoint(scheme, host.address, host.port + n)
               for host in hosts for n, role in enumerate(host.roles)}
-    connects = topology.connects(neighbours, logger, order=listen)  # listen: the roles in the file's order
+    connects = topology.connects(neighbours, logger, order=listen, groups=groups)  # listen: the file's order
     return [Placement(role, host, listen[role], tuple(listen[r] for r in connects[role]))
             for host in hosts for role in host.roles]
 
@@ -221,9 +227,9 @@ def start_script(host: Host, placements: list[Placement], run_id: str, scenario_
 
 
 def write_plan(hosts: list[Host], neighbours, run_id: str, scenario_args: list[str], out: Path, credentials: dict,
-               ready_timeout: float | None = None, record: str | None = None) -> dict[str, Path]:
+               ready_timeout: float | None = None, record: str | None = None, groups=None) -> dict[str, Path]:
     """Each host's folder in `out` (its start.sh, its roles' credentials, mode 0600); the scripts by host."""
-    placements = place(hosts, neighbours)
+    placements = place(hosts, neighbours, groups=groups)
     has_logger = any(p.role == "logger" for p in placements)
     scripts = {}
     for host in hosts:
@@ -250,7 +256,7 @@ def plan_main(parser, args, sc) -> int:
     if args.insecure:
         parser.error("--plan-hosts makes credentials for an authenticated run: drop --insecure")
     try:
-        hosts = load(args.plan_hosts, sc.robots)
+        hosts = load(args.plan_hosts, sc.robots, groups_of(sc))
     except HostsError as e:
         print(f"{parser.prog}: error: {e}", file=sys.stderr)
         return 2
@@ -266,7 +272,7 @@ def plan_main(parser, args, sc) -> int:
     roles = [r for h in hosts for r in h.roles]
     scripts = write_plan(hosts, sc.neighbours, args.run_id, scenario_argv(args.scenario, args), out, make(args.run_id, roles),
                          None if args.ready_timeout == parser.get_default("ready_timeout") else args.ready_timeout,
-                         None if args.record is None else str(args.record))
+                         None if args.record is None else str(args.record), groups_of(sc))
     print(f"{parser.prog}: run {args.run_id}: copy each folder of {out}/ to its host only (it holds the roles' "
           "credentials), then run there, where formation-mpc is installed:")
     for name, script in scripts.items():

@@ -14,7 +14,8 @@ from pathlib import Path
 
 import numpy as np
 
-from agents.controller import answered, create, implementation, run_steps
+from agents.controller import implementation
+from agents.team import Team, link_counts, make_team
 from agents.gaps import gap_meter
 from broker_free_sim.bus import LocalBus
 from broker_free_sim.codec import wire_size
@@ -40,91 +41,93 @@ def central_faults(sc) -> str | None:
             "faults, --kill and --restart need a distributed controller (cpso, dmpc, ...)")
 
 
+class InProcessExchange:
+    """The in-process runtime's exchange (agents/team.py Exchange): a best goes to each of
+    its receivers' inboxes, sent at its round's simulated time with its size on the wire,
+    and a robot's take hands over what has arrived by its own round's time. The links a
+    team holds in memory never come here. A killed robot's inbox hears nothing."""
+
+    def __init__(self, run: "InProcessRun"):
+        self.run = run
+
+    def publish(self, best) -> None:
+        run = self.run
+        size, sent = wire_size(best), run.timing.round_time(best.robot, best.tick, best.generation)
+        for r in run.listeners[best.robot]:
+            if run.team.active[r]:  # a killed agent's process hears nothing
+                run.inbox[r].offer(best, size, sent)
+
+    def take(self, robot: int, stamp) -> list:
+        return self.run.inbox[robot].take(stamp, self.run.timing.round_time(robot, *stamp))
+
+    def record(self, best) -> None:
+        self.run.bus.publish(best)
+
+
 class InProcessRun:
     def __init__(self, scenario: Scenario, bus: LocalBus | None = None, stream_to: Path | None = None,
-                 trace_to: Path | None = None):
+                 trace_to: Path | None = None, team: Team | None = None):
         """trace_to: a run folder to write the run's trace into, as a distributed run does
-        (runtime/trace.py): the sync model's own exchange, to set beside a real run's."""
+        (runtime/trace.py): the sync model's own exchange, to set beside a real run's.
+        team: the robots' team (agents/team.py; default: make_team of every robot)."""
         net = scenario.network
         if net.mode != "sync":
             raise ValueError(f"{net.mode} mode runs on the wall clock: use the distributed runtime")
+        if (why := central_faults(scenario)) is not None:
+            raise ValueError(why)
         self.scenario = scenario
         self.bus = bus or LocalBus()
         self.plant = Plant(scenario, gap_meter(scenario))
         # a centralised controller plans for the whole team; a distributed one is one agent per robot
         self.central = None if scenario.distributed else implementation(scenario.controller)(scenario,
                                                                                                scenario.controller)
-        self.agents = [create(scenario, j) for j in range(scenario.robots)] if self.central is None else []
+        robots = range(scenario.robots) if self.central is None else ()
+        self.team = team if team is not None else make_team(scenario, robots)
         self.log = RunLog(scenario, stream_to)
         self.step_times: list[float] = []
         self.timing = Timing(scenario)
         self.staleness = staleness_for(scenario)  # a recorded network's receive rule, built once for every inbox
-        self.inbox = [self.new_inbox(j) for j in range(len(self.agents))]
-        if (why := central_faults(scenario)) is not None:
-            raise ValueError(why)
+        self.inbox = [self.new_inbox(j) for j in self.team.robots]
+        self.listeners = [self.team.listeners(j) for j in range(scenario.robots)]  # of robot j's bests, via the inboxes
+        self.exchange = InProcessExchange(self)
         self.states: dict = {}
         self.controls: dict = {}
-        self.receivers = [[j for j in range(scenario.robots) if i in scenario.neighbours[j]]
-                          for i in range(scenario.robots)]  # of robot i's bests
         self.bus.subscribe("state/*", lambda s: self.states.__setitem__(s.robot, s))
         self.bus.subscribe("control/*", lambda c: self.controls.__setitem__(c.robot, c))
         self.telemetry = TelemetryLog(scenario.rounds if scenario.distributed else None)
         self.bus.subscribe("telemetry/*", self.telemetry.add)
-        self.active = [True] * scenario.robots
         self.failures = FailureSchedule(net)
-        self.trace_to = trace_to
-        self.traces = [None] * len(self.agents)
         self.plant_trace = None
         if trace_to is not None:
             trace.clear(trace_to)
-            self.traces = [self.new_trace(j) for j in range(len(self.agents))]
+            self.team.trace = trace.TeamTrace(self.team, trace_to, scenario, "inprocess", per_robot=True)
             self.plant_trace = trace.PlantTrace(trace_to, scenario, "inprocess")
 
-    def new_trace(self, j: int):
-        if self.trace_to is None:
-            return None
-        return trace.AgentTrace(self.trace_to, self.scenario, j, self.scenario.neighbours[j], "inprocess")
+    @property
+    def agents(self) -> list:
+        """Each robot's controller, by robot."""
+        return self.team.controllers if self.central is None else []
 
     def new_inbox(self, j: int) -> Inbox:
-        return Inbox(j, self.scenario.neighbours[j], self.timing,
-                     link_model(self.scenario.network.faults, self.scenario.seed), self.staleness)
-
-    def round_time(self, best) -> int:
-        """Simulated ns of the round in which `best` is published."""
-        return self.timing.round_time(best.robot, best.tick, best.generation)
+        """Robot j's inbox of the bests it hears through the exchange (the links its team
+        does not hold in memory)."""
+        return Inbox(j, self.team.exchanged(j), self.timing, link_model(self.scenario.network.faults, self.scenario.seed),
+                     self.staleness)
 
     def fail(self, what: str, j: int) -> bool:
         """A killed agent stops taking part; a restarted one comes back as a fresh agent
         (cold swarm, sequence numbers from the start). Whether anything changed."""
-        if what == "kill" and self.active[j]:
-            self.active[j] = False
+        team = self.team
+        if what == "kill" and team.active[j]:
+            team.kill(j)
             return True
-        if what == "restart" and not self.active[j]:
-            self.active[j], self.agents[j] = True, create(self.scenario, j)
+        if what == "restart" and not team.active[j]:
+            team.restart(j)
             self.inbox[j] = self.new_inbox(j)  # a new process: it heard nothing while it was gone
-            if self.traces[j] is not None:
-                self.traces[j].close()
-                self.traces[j] = self.new_trace(j)
+            if team.trace is not None:
+                team.trace.restart(j)
             return True
         return False
-
-    def exchange(self, bests: dict) -> dict:
-        """One round time: hand every best of it to its receivers' inboxes (sent now, with its
-        size on the wire) and publish it on the bus (the recorder), then give each agent
-        what has arrived by then."""
-        sent = {j: self.round_time(best) for j, best in bests.items()}
-        for j, best in bests.items():
-            size = wire_size(best)
-            for r in self.receivers[j]:
-                if self.active[r]:  # a killed agent's process hears nothing
-                    self.inbox[r].offer(best, size, sent[j])
-            self.bus.publish(best)
-        taken = {j: self.inbox[j].take((best.tick, best.generation), sent[j]) if answered(best) else None
-                 for j, best in bests.items()}
-        if self.trace_to is not None:
-            for j, best in bests.items():
-                self.traces[j].round_done(best, taken[j])
-        return taken
 
     def tick(self):
         """One control step of every robot, then one plant step; the tick's record."""
@@ -136,13 +139,14 @@ class InProcessRun:
         if self.central is not None:
             self.central_step(k)
         else:
-            steps = {j: a.control_step(self.states[j]) for j, a in enumerate(self.agents) if self.active[j]}
-            order = None if self.timing.lockstep else self.round_time  # equal paces: every round at once
-            for j, control in run_steps(steps, self.exchange, order).items():
-                if self.traces[j] is not None:
-                    self.traces[j].tick_done()
+            team = self.team
+            controls = team.step({j: self.states[j] for j in team.robots}, self.exchange)
+            if team.trace is not None:
+                team.trace.tick_done(k)
+            for j, control in sorted(controls.items()):
                 bus.publish(control)
-                bus.publish(Telemetry(**self.agents[j].report(k), **self.inbox[j].take_counts()))
+                bus.publish(Telemetry(**team.controller(j).report(k),
+                                      **link_counts(team, j, self.inbox[j].take_counts())))
         record = plant.advance(self.controls)
         if self.plant_trace is not None:
             self.plant_trace.tick_done(record, self.controls, self.failures.events)
@@ -165,9 +169,10 @@ class InProcessRun:
                 if progress:
                     progress.tick(record)
         finally:
-            for t in [*self.traces, self.plant_trace]:
-                if t is not None:
-                    t.close()
+            if self.team.trace is not None:
+                self.team.trace.close()
+            if self.plant_trace is not None:
+                self.plant_trace.close()
 
 
 def run_inprocess(scenario: Scenario, out_dir: Path, quiet: bool = False, record: Path | None = None,

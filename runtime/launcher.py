@@ -20,6 +20,7 @@ from multiprocessing.connection import wait
 from pathlib import Path
 
 from runtime import credentials, topology, trace
+from runtime.groups import groups_of, role_of_robot
 from runtime.cli import summary_table
 from runtime.memory import own_share_mb, peak_rss_mb
 from runtime.roles import load_run_kernels, role_options, run_role
@@ -94,6 +95,8 @@ class Launch:
         the run's trace (runtime/trace.py), which --replay reruns."""
         self.scenario, self.out_dir, self.quiet, self.record = scenario, out_dir, quiet, record
         self.bag, self.trace = bag, trace
+        self.groups = groups_of(scenario)  # the robots of each agent process
+        self.threads = max(1, len(os.sched_getaffinity(0)) // len(self.groups))  # each agent process's share of the cores
         self.run_id = secrets.token_hex(4)
         self.ready_timeout = ready_timeout
         # fresh credentials for every role, kept in this process and handed over the spawn pipe
@@ -112,12 +115,12 @@ class Launch:
         self.shares: dict[str, dict] = {}  # USS and PSS of the processes that report to no one, at the run's end
 
     def roles(self) -> list[str]:
-        return credentials.roles(self.scenario.robots, logger=self.record is not None)
+        return credentials.roles(self.scenario.robots, logger=self.record is not None, groups=self.groups)
 
     def spawn(self, role: str, listen: str, connect: list[str]) -> None:
         opts = role_options(self.scenario, self.run_id, listen, connect, self.out_dir, self.quiet,
                             self.ready_timeout, self.record is not None, self.record, self.credentials.get(role),
-                            os.getpid(), self.bag, self.trace)
+                            os.getpid(), self.bag, self.trace, threads=self.threads)
         if role == "plant":
             opts["supervisor"] = self._plant_end
         p = self.ctx.Process(target=run_role, args=(role, opts), name=role)
@@ -145,7 +148,7 @@ class Launch:
 
     def connects(self) -> dict[str, list[str]]:
         """The roles in the order they start, each with the roles it connects to (runtime/topology.py)."""
-        return topology.connects(self.scenario.neighbours, self.record is not None)
+        return topology.connects(self.scenario.neighbours, self.record is not None, groups=self.groups)
 
     def write_pids(self) -> None:
         pids = {"launcher": os.getpid(), "fork server": fork_server_pid(),
@@ -154,9 +157,10 @@ class Launch:
             {"run_id": self.run_id, "pids": pids, "endpoints": self.endpoints}, indent=2))
 
     def carry_out(self, request) -> None:
-        """The plant's scheduled agent failures: ('kill', j) or ('restart', j)."""
+        """The plant's scheduled agent failures: ('kill', j) or ('restart', j), of an agent
+        alone in its process (a process of several carries out its robots' own)."""
         what, robot = request
-        role = f"agent:{robot}"
+        role = role_of_robot(self.groups, robot)
         p = self.procs.get(role)
         if what == "kill":
             if p is not None and p.exitcode is None:
@@ -168,7 +172,7 @@ class Launch:
         elif what == "restart" and (p is None or p.exitcode is not None):
             if p is not None:
                 self.retired.append(self.procs.pop(role))
-            linked = topology.peers(self.scenario.neighbours, self.record is not None)[role]
+            linked = topology.peers(self.scenario.neighbours, self.record is not None, self.groups)[role]
             self.spawn(role, f"{self.scheme}/127.0.0.1:{free_ports(1)[0]}",
                        [self.endpoints[r] for r in linked if r in self.endpoints])
             self.write_pids()
@@ -295,8 +299,9 @@ def run_distributed(scenario, out_dir: Path, quiet: bool = False, record: Path |
         shares = summary.setdefault("own_share_mb", {})
         shares.update(launch.shares)
         summary["own_share_mb_total"] = {k: round(sum(s[k] for s in shares.values() if s), 1) for k in ("uss", "pss")}
-        linked = topology.peers(scenario.neighbours, record is not None)
-        summary["links"] = {"total": topology.link_count(scenario.neighbours, record is not None),
+        groups = groups_of(scenario)
+        linked = topology.peers(scenario.neighbours, record is not None, groups)
+        summary["links"] = {"total": topology.link_count(scenario.neighbours, record is not None, groups),
                             "per_role": {role: len(others) for role, others in linked.items()}}
         summary["trace"] = trace_summary(out_dir, scenario) if trace else None
         summary_path.write_text(json.dumps(summary, indent=2) + "\n")

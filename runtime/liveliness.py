@@ -3,7 +3,9 @@ prefix): who is up, and who is ready.
 
 A role declares its name once its subscribers are up (whoever sees the token can reach
 them), then `<name>/ready` once it has found the peers it needs: agent j as "j" and
-"j/ready", the plant as "plant", the logger as "logger" and "logger/ready". The plant waits
+"j/ready", the plant as "plant", the logger as "logger" and "logger/ready". A process of
+several agents declares its role ("agents:0-3", "agents:0-3/ready") and each of its
+robots' tokens. The plant waits
 for every agent's and (when told) the logger's ready token; an agent waits for the plant
 and its neighbours; a token that goes away is a process gone (or a link cut).
 """
@@ -17,6 +19,13 @@ PLANT, LOGGER = "plant", "logger"
 
 def agent(robot: int) -> str:
     return str(robot)
+
+
+def process(role: str) -> str:
+    """The token of an agent process of several robots (its role, agents:<a>-<b>): up as long
+    as the process is, whichever of its robots run (each robot's own token goes and comes
+    with its kills and restarts)."""
+    return role
 
 
 def ready(name: str) -> str:

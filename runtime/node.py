@@ -20,6 +20,7 @@ import zenoh
 from broker_free_sim import codec
 from runtime import liveliness
 from runtime.credentials import access_control
+from runtime.groups import groups_of
 from runtime.transport import ALIVE, ZenohBus, zenoh_config
 
 log = logging.getLogger("formation-mpc")
@@ -54,7 +55,7 @@ class Node:
         """credentials: this role's (runtime.credentials); None: an unauthenticated peer (--insecure)."""
         self.scenario, self.run_id = scenario, run_id
         self.authenticated = credentials is not None
-        access = None if credentials is None else access_control(run_id, scenario.neighbours)
+        access = None if credentials is None else access_control(run_id, scenario.neighbours, groups_of(scenario))
         self.connect = list(connect)
         self.config = zenoh_config(listen, connect, lease_ms, credentials, access)
         self.decoder = codec.Decoder.for_scenario(scenario)

@@ -18,6 +18,7 @@ from broker_free_sim.plant import Plant
 from broker_free_sim.runlog import RunLog, TelemetryLog, percentiles_ms, safety_summary, summary, write_outputs
 from runtime import liveliness
 from runtime.cli import Progress
+from runtime.groups import groups_of, role_of
 from runtime.memory import own_share_mb, peak_rss_mb
 from runtime.node import Liveliness, Message, Node, log
 from runtime.trace import PlantTrace
@@ -42,6 +43,9 @@ class PlantProcess:
         self.failures = FailureSchedule(sc.network)
         self.running = False  # from tick 0 on, agents that come and go are agent events
         self.trace = PlantTrace(out_dir, sc, node.run_id) if trace else None  # the controls applied, tick by tick
+        # robots held by a process of several agents, and that process's token; every robot's process
+        self.grouped = {j: liveliness.process(role_of(g)) for g in groups_of(sc) if len(g) > 1 for j in g}
+        self.role = {j: role_of(g) for g in groups_of(sc) for j in g}
 
     def take_in(self, ev) -> None:
         """Controls (the newest per robot) and telemetry; an agent that joins or is lost
@@ -57,18 +61,35 @@ class PlantProcess:
         elif isinstance(ev, Liveliness) and self.running and (robot := liveliness.robot_of(ev.name)) is not None:
             self.failures.note(robot, "joined" if ev.alive else "lost", self.plant.tick, self.plant.t)
 
+    def up(self, j: int, tick: int) -> bool:
+        """Whether robot j's agent takes part in `tick`: alone in its process, its token is up;
+        in a process of several, that process's is and the schedule has the robot up (the
+        process carries out its robots' failures between two ticks)."""
+        alive = self.node.alive
+        if j not in self.grouped:
+            return liveliness.agent(j) in alive
+        return self.grouped[j] in alive and not self.failures.down_at(j, tick * self.scenario.dt)
+
+    def ready(self, j: int, tick: int) -> bool:
+        """Whether robot j's agent has found its peers and takes part in `tick`."""
+        if j not in self.grouped:
+            return liveliness.agent_ready(j) in self.node.alive
+        return liveliness.ready(self.grouped[j]) in self.node.alive and self.up(j, tick)
+
     def missing_controls(self, tick: int, robots) -> list[int]:
         """Of `robots` (those ready when the tick's state went out), the live ones whose
         control of `tick` has not come in."""
-        alive = self.node.alive
-        return [j for j in robots if liveliness.agent(j) in alive
+        return [j for j in robots if self.up(j, tick)
                 and (self.controls.get(j) is None or self.controls[j].tick != tick)]
 
     def fail(self, what: str, robot: int) -> bool:
-        """A scheduled kill or restart: the launcher carries it out. A kill is waited for
-        (the launcher says when the process is gone), so that it takes effect between two
-        ticks, as in-process: the agent never sees the state of the tick it dies at, and
-        its trace holds every tick it took part in."""
+        """A scheduled kill or restart. Of an agent alone in its process, the launcher
+        carries it out; a kill is waited for (the launcher says when the process is gone),
+        so that it takes effect between two ticks, as in-process: the agent never sees the
+        state of the tick it dies at, and its trace holds every tick it took part in. A
+        process of several agents carries out its robots' own, by the schedule."""
+        if robot in self.grouped:
+            return True
         if self.supervisor is None:
             log.warning("cannot %s agent %d: no launcher (roles started by hand)", what, robot)
             return False
@@ -84,7 +105,7 @@ class PlantProcess:
             node.take_until(self.take_in, deadline=self.t_start + k * self.period)
         t0 = time.monotonic()
         # the robots whose control of this tick the plant waits for: those ready as its state goes out
-        awaited = [j for j in range(self.scenario.robots) if liveliness.agent_ready(j) in node.alive]
+        awaited = [j for j in range(self.scenario.robots) if self.ready(j, k)]
         for s in plant.states():
             node.publish(s)
         deadline = t0 + (self.period if self.realtime else self.scenario.network.control_timeout)
@@ -104,7 +125,7 @@ class PlantProcess:
         last = self.plant.tick - 1
         self.node.take_until(self.take_in, lambda: all(
             self.telemetry.ticks_seen.get(j, -1) >= last for j in range(self.scenario.robots)
-            if liveliness.agent(j) in self.node.alive), time.monotonic() + wait_s)
+            if self.up(j, last)), time.monotonic() + wait_s)
 
     def summary(self, wall_s: float) -> dict:
         t = self.telemetry
@@ -116,9 +137,9 @@ class PlantProcess:
                        fallback_ticks=int(self.plant.fallback_ticks.sum()),
                        safety=safety_summary(self.plant.safety, self.scenario), plant=self.plant.disturbances(),
                        peak_rss_mb={"plant": round(peak_rss_mb(), 1),
-                                    **{f"agent:{j}": round(mb, 1) for j, mb in sorted(t.peak_rss_mb.items())}},
+                                    **{self.role[j]: round(mb, 1) for j, mb in sorted(t.peak_rss_mb.items())}},
                        own_share_mb={"plant": own_share_mb(),
-                                     **{f"agent:{j}": share for j, share in sorted(t.own_share_mb.items())}},
+                                     **{self.role[j]: share for j, share in sorted(t.own_share_mb.items())}},
                        deadline_misses=self.deadline_misses, agent_events=self.failures.events,
                        authenticated=self.node.authenticated)
 
@@ -134,8 +155,8 @@ def run_plant(scenario, run_id: str, listen, connect, out_dir: Path, ready_timeo
         bus.subscribe("telemetry/*")
         bus.watch_alive(liveliness.EVERY)
         bus.declare_alive(liveliness.PLANT)
-        peers = ({liveliness.agent_ready(j) for j in range(scenario.robots)}
-                 | ({liveliness.ready(liveliness.LOGGER)} if expect_logger else set()))
+        peers = ({liveliness.ready(proc.grouped[j]) if j in proc.grouped else liveliness.agent_ready(j)
+                  for j in range(scenario.robots)} | ({liveliness.ready(liveliness.LOGGER)} if expect_logger else set()))
         progress = Progress(scenario.ticks, enabled=not quiet, label=f"{scenario.name} (distributed)")
         t0 = time.monotonic()
         try:

@@ -60,7 +60,7 @@ class Life:
         i = self.row if i is None else i
         c = self.stream.columns
         where = f" (tick {c['tick'][i]}, round {c['round'][i]})" if i < self.stream.rows else ""
-        return f"{self.stream.path.name} row {i}{where}"
+        return f"{self.stream.label} row {i}{where}"
 
     @property
     def done(self) -> bool:
@@ -68,7 +68,7 @@ class Life:
 
 
 def _check_meta(stream: trace_mod.Stream, sc, what: str) -> None:
-    meta, name = stream.meta, stream.path.name
+    meta, name = stream.meta, stream.label
     expect = {"version": str(trace_mod.VERSION), "scenario": trace_mod.scenario_digest(sc),
               "code": trace_mod.code_digest()}
     why = {"version": "written by another version of the trace format",

@@ -1,4 +1,4 @@
-"""Entry point of one distributed role (plant, agent:<j>, logger), in a child process
+"""Entry point of one distributed role (plant, agent:<j> or agents:<a>-<b>, logger), in a child process
 spawned by the launcher or started by hand with `launch.py --role`.
 
 Exit status: 0 done, 1 failure (peers missing, an error), 128 + signal when stopped.
@@ -11,23 +11,32 @@ import sys
 import traceback
 from pathlib import Path
 
+from runtime.groups import agent_roles, groups_of, robots_of
 from runtime.node import PeersMissing
 from runtime.signals import Shutdown, die_with_parent, install_signal_handlers
 from runtime.transport import configure_zenoh_runtime
 
 
-def parse_role(role: str, robots: int) -> tuple[str, int | None]:
-    """'plant' | 'logger' | 'agent:<j>' -> (name, robot); ValueError if malformed."""
+def parse_role(role: str, groups) -> tuple[str, tuple[int, ...] | None]:
+    """'plant' | 'logger' | an agent process's role of this run (runtime/groups.py: `groups`,
+    the robots of each) -> (name, its robots); ValueError naming the run's roles otherwise."""
     if role in ("plant", "logger"):
         return role, None
-    if role.startswith("agent:") and role[6:].isdigit() and int(role[6:]) < robots:
-        return "agent", int(role[6:])
-    raise ValueError(f"role {role!r}: expected plant, logger or agent:<j> with 0 <= j < {robots}")
+    robots = robots_of(role)
+    if robots is not None and robots in [tuple(g) for g in groups]:
+        return "agent", robots
+    n = sum(len(g) for g in groups)
+    if all(len(g) == 1 for g in groups):
+        expected = f"agent:<j> with 0 <= j < {n}"
+    else:
+        names = agent_roles(groups)
+        expected = f"one of this run's agent processes ({', '.join(names[:4])}{', ...' if len(names) > 4 else ''})"
+    raise ValueError(f"role {role!r}: expected plant, logger or {expected}")
 
 
 def role_options(sc, run_id: str, listen, connect, out: Path, quiet: bool, ready_timeout: float,
                  expect_logger: bool, record: Path | None, credentials=None, parent_pid: int | None = None,
-                 bag: Path | None = None, trace: bool = True) -> dict:
+                 bag: Path | None = None, trace: bool = True, threads: int = 1) -> dict:
     """What role_main takes: picklable values (they cross a spawn, through its pipe: the
     role's credentials never appear on a command line). The scenario is the validated
     Scenario itself: the launcher (or launch.py --role, in the same process) read and
@@ -35,7 +44,7 @@ def role_options(sc, run_id: str, listen, connect, out: Path, quiet: bool, ready
     return {"scenario": sc, "run_id": run_id, "listen": listen, "connect": list(connect),
             "out": str(out), "quiet": quiet, "ready_timeout": ready_timeout, "expect_logger": expect_logger,
             "record": str(record) if record else None, "credentials": credentials, "parent_pid": parent_pid,
-            "bag": str(bag) if bag else None, "trace": trace}
+            "bag": str(bag) if bag else None, "trace": trace, "threads": threads}
 
 
 def load_run_kernels(sc) -> None:
@@ -56,14 +65,16 @@ def role_main(role: str, opts: dict) -> int:
     try:
         die_with_parent(opts.get("parent_pid"))
         sc = opts["scenario"]
-        name, robot = parse_role(role, sc.robots)
+        name, robots = parse_role(role, groups_of(sc))
         common = dict(run_id=opts["run_id"], listen=opts.get("listen"), connect=opts.get("connect", []),
                       ready_timeout=opts.get("ready_timeout", 30.0), credentials=opts.get("credentials"))
         if name == "agent":
             from agents.controller import load_controller_kernels
+            from agents.team import use_threads
             from runtime.agent_process import run_agent
+            use_threads(opts.get("threads", 1))  # its share of the machine's cores: the other processes have theirs
             load_controller_kernels(sc)
-            return run_agent(sc, robot, out_dir=Path(opts["out"]) if opts.get("trace", True) else None, **common)
+            return run_agent(sc, robots, out_dir=Path(opts["out"]) if opts.get("trace", True) else None, **common)
         if name == "plant":
             from runtime.plant_process import run_plant
             from viz.plots import make_plots_or_warn

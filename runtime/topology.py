@@ -3,7 +3,8 @@
 Zenoh peers do not forward for each other (peer-to-peer routing), so every flow of data
 needs a direct link between its publisher and its subscriber:
 - agent j and the plant: j's state out, j's control and telemetry in;
-- agent j and its graph neighbours: the bests, both ways along an edge;
+- agent j and its graph neighbours: the bests, both ways along an edge (an edge inside
+  one agent process, `--agents-per-process`, needs no link);
 - the logger and every other role: it records the states, the controls, the telemetry
   and the plant's tick records.
 That is all a run needs. Gossip scouting is off (runtime/transport.py), so no peer links
@@ -22,22 +23,27 @@ import shutil
 import subprocess
 
 from runtime.credentials import roles as roles_of_run
+from runtime.groups import agent_groups, role_of
 
 
-def peers(neighbours, logger: bool = True) -> dict[str, list[str]]:
-    """Every role of a run (graph `neighbours`, robot j's list at index j) and the roles it
-    links to, in roles() order."""
+def peers(neighbours, logger: bool = True, groups=None) -> dict[str, list[str]]:
+    """Every role of a run (graph `neighbours`, robot j's list at index j; `groups`: the
+    robots of each agent process, runtime/groups.py, default one per robot) and the roles
+    it links to, in roles() order. Two robots in one process need no link."""
     n = len(neighbours)
-    linked = {role: set() for role in roles_of_run(n, logger)}
+    groups = agent_groups(n) if groups is None else groups
+    linked = {role: set() for role in roles_of_run(n, logger, groups)}
+    holder = {j: role_of(g) for g in groups for j in g}
 
     def link(a: str, b: str) -> None:
-        linked[a].add(b)
-        linked[b].add(a)
+        if a != b:
+            linked[a].add(b)
+            linked[b].add(a)
 
     for j in range(n):
-        link(f"agent:{j}", "plant")
+        link(holder[j], "plant")
         for i in neighbours[j]:  # the bests of i go to j: one link per edge, whichever way it runs
-            link(f"agent:{j}", f"agent:{i}")
+            link(holder[j], holder[i])
     if logger:
         for role in linked:
             if role != "logger":
@@ -46,12 +52,12 @@ def peers(neighbours, logger: bool = True) -> dict[str, list[str]]:
     return {role: sorted(others, key=order.__getitem__) for role, others in linked.items()}
 
 
-def connects(neighbours, logger: bool = True, order=None) -> dict[str, list[str]]:
+def connects(neighbours, logger: bool = True, order=None, groups=None) -> dict[str, list[str]]:
     """Every role and the roles it connects to: the ones it links to that come before it
     in `order` (each link made once, by its later end), in roles() order. `order`: the
     order the roles start in, every role of the run once (default roles(); across hosts
     the hosts file's, runtime/hosts.py)."""
-    linked = peers(neighbours, logger)
+    linked = peers(neighbours, logger, groups)
     order = list(linked) if order is None else list(order)
     if sorted(order) != sorted(linked):
         raise ValueError(f"connects: the order {order} is not the run's roles {list(linked)}")
@@ -66,8 +72,8 @@ def full_mesh(roles) -> dict[str, list[str]]:
     return {role: roles[:k] for k, role in enumerate(roles)}
 
 
-def link_count(neighbours, logger: bool = True) -> int:
-    return sum(len(c) for c in connects(neighbours, logger).values())
+def link_count(neighbours, logger: bool = True, groups=None) -> int:
+    return sum(len(c) for c in connects(neighbours, logger, groups=groups).values())
 
 
 def established_links(endpoints: dict[str, str], pids: dict[str, int]) -> int | None:

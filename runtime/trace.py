@@ -6,23 +6,27 @@ Given the scenario and its seed, a run is decided by what its processes happened
   handed (stamp and sequence number), or none; the rounds it ran in a tick (realtime's
   anytime stop) and the ticks whose state it acted on;
 - the plant, at each tick: which robots' controls it applied, and which fell back;
-- kills and restarts: an agent's life is a file of its own, from its first tick to its
-  last.
+- kills and restarts: an agent's life runs from its first tick to its last; a restarted
+  agent is a new life.
 
 Format: Arrow IPC streams (https://arrow.apache.org/docs/format/Columnar.html#ipc-streaming-format),
-one per role and agent life, in RUN_DIR/trace/: `plant.arrows` and
-`agent-<j>-<life>.arrows`, zstd-compressed, one record batch per tick, written before
-the agent publishes its control (the plant: after it advanced the tick), so a killed
-process or run leaves a readable prefix of complete ticks. Any Arrow reader opens them,
-e.g. `pyarrow.ipc.open_stream(open(path, "rb")).read_all()`. Each stream's schema
-metadata says what wrote it: the format and its version, the role, the scenario's
-digest and the code's (the controllers and the plant), the neighbours.
+one per role and agent process life, in RUN_DIR/trace/: `plant.arrows`, and
+`agent-<j>-<n>.arrows` for a process of robot j alone (n: the process's life) or
+`agents-<first>-<last>-<n>.arrows` for a process of several (`--agents-per-process`),
+zstd-compressed, one record batch per tick, written before the process publishes its
+controls (the plant: after it advanced the tick), so a killed process or run leaves a
+readable prefix of complete ticks. Any Arrow reader opens them, e.g.
+`pyarrow.ipc.open_stream(open(path, "rb")).read_all()`. Each stream's schema metadata
+says what wrote it: the format and its version, the role, the scenario's digest and the
+code's (the controllers and the plant), its robots and their neighbours.
 
-Columns, agents (a row per exchange round): tick, round, final (its last round of the
-tick), wall_ns (the agent's monotonic clock when the round's take returned), best (a
-digest of the best it published at the round), and per neighbour, in the scenario's
-order: from_tick, from_round, from_seq (the newest best of that neighbour handed over
-at the round; -1: nothing newer than before). The plant (a row per tick): tick, wall_ns
+Columns, agents (a row per robot and exchange round): robot, life (the robot's life in
+this stream: a robot restarted inside its process of several starts a new one), tick,
+round, final (its last round of the tick), wall_ns (the process's monotonic clock when
+the round's take returned), best (a digest of the best it published at the round), and
+per neighbour of the robot, in the scenario's order: from_tick, from_round, from_seq (the
+newest best of that neighbour handed over at the round; -1: nothing newer than before).
+A reader splits a stream into one per robot and life (`read`). The plant (a row per tick): tick, wall_ns
 (after the tick's advance), applied (per robot: the tick of the control applied, -1:
 the fallback), control (per robot: a digest of the control applied; 0 for a
 fallback), events (the agent events noted during the tick, as JSON).
@@ -47,7 +51,7 @@ import agents
 from broker_free_sim import kernel_cache
 
 FORMAT = "formation-mpc trace"
-VERSION = 1
+VERSION = 2  # 2: an agent stream per process (its robots' rows, robot and life columns); 1: one per robot
 TRACE_DIR = "trace"
 NONE = -1
 _OPTIONS = ipc.IpcWriteOptions(compression="zstd")
@@ -105,12 +109,15 @@ def clear(out_dir: Path) -> None:
         old.unlink()
 
 
-def agent_schema(n: int) -> pa.Schema:
-    """Per-neighbour columns are lists of n (variable-size lists: Arrow has no fixed-size list of 0)."""
-    per = [(name, pa.list_(kind)) for name, kind in (("from_tick", pa.int32()), ("from_round", pa.int32()),
-                                                        ("from_seq", pa.int64()))]
-    return pa.schema([("tick", pa.int32()), ("round", pa.int32()), ("final", pa.bool_()), ("wall_ns", pa.int64()),
-                      ("best", pa.int64()), *per])
+HANDED = (("from_tick", pa.int32(), np.int32), ("from_round", pa.int32(), np.int32), ("from_seq", pa.int64(), np.int64))
+
+
+def agent_schema() -> pa.Schema:
+    """Per-neighbour columns are lists, as long as the row's robot has neighbours
+    (variable-size lists: robots differ, and Arrow has no fixed-size list of 0)."""
+    return pa.schema([("robot", pa.int32()), ("life", pa.int32()), ("tick", pa.int32()), ("round", pa.int32()),
+                      ("final", pa.bool_()), ("wall_ns", pa.int64()), ("best", pa.int64()),
+                      *[(name, pa.list_(kind)) for name, kind, _ in HANDED]])
 
 
 def plant_schema(m: int) -> pa.Schema:
@@ -143,11 +150,12 @@ class _Stream:
             self.writer = None
 
 
-def _new_life(folder: Path, robot: int) -> tuple[int, Path]:
-    """The next free life number of robot's agent (a restart is a new life) and its file."""
+def _new_life(folder: Path, stem: str) -> tuple[int, Path]:
+    """The next free life number of an agent process's stream (a restarted process is a new
+    life) and its file."""
     life = 0
     while True:
-        path = folder / f"agent-{robot}-{life}.arrows"
+        path = folder / f"{stem}-{life}.arrows"
         try:
             os.close(os.open(path, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644))
             return life, path
@@ -156,59 +164,152 @@ def _new_life(folder: Path, robot: int) -> tuple[int, Path]:
 
 
 class AgentTrace:
-    """Robot j's agent: a row per exchange round, a batch per tick (see the module docstring)."""
+    """One agent process's stream: a row per robot and exchange round, a batch per tick (see
+    the module docstring). `robots`: the robots it holds (one, or a group)."""
 
-    def __init__(self, out_dir: Path, scenario, robot: int, neighbours, run_id: str = ""):
+    def __init__(self, out_dir: Path, scenario, robots, run_id: str = ""):
         folder = Path(out_dir) / TRACE_DIR
         folder.mkdir(parents=True, exist_ok=True)
-        self.neighbours = tuple(neighbours)
-        self.index = {i: k for k, i in enumerate(self.neighbours)}
-        self.life, path = _new_life(folder, robot)
-        schema = agent_schema(len(self.neighbours)).with_metadata(
-            _metadata(scenario, f"agent:{robot}", run_id, robot=robot, life=self.life,
-                      neighbours=list(self.neighbours)))
+        robots = [int(robots)] if isinstance(robots, (int, np.integer)) else [int(j) for j in robots]
+        self.neighbours = {j: tuple(scenario.neighbours[j]) for j in robots}
+        self.index = {j: {i: k for k, i in enumerate(nb)} for j, nb in self.neighbours.items()}
+        stem = f"agent-{robots[0]}" if len(robots) == 1 else f"agents-{robots[0]}-{robots[-1]}"
+        role = f"agent:{robots[0]}" if len(robots) == 1 else f"agents:{robots[0]}-{robots[-1]}"
+        self.process_life, path = _new_life(folder, stem)
+        schema = agent_schema().with_metadata(
+            _metadata(scenario, role, run_id, robots=robots, life=self.process_life,
+                      neighbours={str(j): list(nb) for j, nb in self.neighbours.items()}))
         self.stream = _Stream(path, schema)
-        self._clear()
+        self.life = dict.fromkeys(robots, 0)  # each robot's life in this stream
+        self.blocks: list[tuple] = []  # the tick's rows so far, in blocks of arrays
 
-    def _clear(self) -> None:
-        self.tick, self.round, self.final, self.wall, self.poses, self.plans, self.costs = [], [], [], [], [], [], []
-        self.from_tick, self.from_round, self.from_seq = [], [], []
+    def restart(self, robot: int) -> None:
+        """robot, held by this process with others, is a new agent: its rows a new life."""
+        self.life[robot] += 1
 
     def round_done(self, best, taken) -> None:
         """The round of `best` (published) and the neighbours' bests handed over (None: its last round)."""
-        self.tick.append(best.tick)
-        self.round.append(best.generation)
-        self.final.append(best.final)
-        self.wall.append(time.monotonic_ns())
-        self.poses.append(best.pose)
-        self.plans.append(best.plan.copy())  # a controller may reuse its array: the digest is of what it sent
-        self.costs.append(best.cost)
-        n = len(self.neighbours)
-        ft, fr, fs = [NONE] * n, [NONE] * n, [NONE] * n
+        j = best.robot
+        index = self.index[j]
+        handed = np.full((1, len(index), 3), NONE, np.int64)
         for m in taken or ():
-            k = self.index[m.robot]
-            if (m.tick, m.generation) > (ft[k], fr[k]):
-                ft[k], fr[k], fs[k] = m.tick, m.generation, m.seq
-        self.from_tick += ft
-        self.from_round += fr
-        self.from_seq += fs
+            k = index[m.robot]
+            if (m.tick, m.generation) > (handed[0, k, 0], handed[0, k, 1]):
+                handed[0, k] = m.tick, m.generation, m.seq
+        # a copy of the plan: a controller may reuse its array, and the digest is of what it sent
+        self.rows(j, [best.tick], [best.generation], [best.final], [time.monotonic_ns()], np.asarray(best.pose)[None],
+                  np.array(best.plan, float)[None], [best.cost], handed)
+
+    def rows(self, robot, ticks, rounds, finals, walls, poses, plans, costs, handed) -> None:
+        """Rounds of robot's tick, as arrays, a row each: handed (rows, neighbours, 3) the
+        newest (tick, round, seq) of each neighbour handed over, NONE for nothing."""
+        n = len(rounds)
+        self.blocks.append((np.full(n, robot, np.int32), np.full(n, self.life[robot], np.int32),
+                            np.asarray(ticks, np.int32), np.asarray(rounds, np.int32), np.asarray(finals, np.bool_),
+                            np.asarray(walls, np.int64), np.asarray(poses, float), np.asarray(plans, float),
+                            np.asarray(costs, float), np.asarray(handed, np.int64).reshape(n, -1, 3)))
 
     def tick_done(self) -> None:
-        """The tick's rows to disk (before its control is published)."""
-        if not self.tick:
+        """The tick's rows to disk (before its controls are published)."""
+        if not self.blocks:
             return
-        offsets = pa.array(np.arange(len(self.tick) + 1, dtype=np.int32) * len(self.neighbours))
-        fixed = [pa.ListArray.from_arrays(offsets, pa.array(values, kind))
-                 for values, kind in ((self.from_tick, pa.int32()), (self.from_round, pa.int32()),
-                                      (self.from_seq, pa.int64()))]
-        digests = best_digests(self.poses, self.plans, self.costs)
-        self.stream.write([pa.array(self.tick, pa.int32()), pa.array(self.round, pa.int32()), pa.array(self.final),
-                           pa.array(self.wall, pa.int64()), pa.array(digests), *fixed])
-        self._clear()
+        blocks, self.blocks = self.blocks, []
+        robots, lives, ticks, rounds, finals, walls, poses, plans, costs = (
+            np.concatenate([b[i] for b in blocks]) for i in range(9))
+        widths = np.repeat([b[9].shape[1] for b in blocks], [len(b[0]) for b in blocks])
+        offsets = pa.array(np.concatenate([[0], np.cumsum(widths)]).astype(np.int32))
+        flat = np.concatenate([b[9].reshape(-1, 3) for b in blocks])
+        handed = [pa.ListArray.from_arrays(offsets, pa.array(flat[:, c].astype(dtype), kind))
+                  for c, (_, kind, dtype) in enumerate(HANDED)]
+        digests = best_digests(poses, plans, costs)
+        self.stream.write([pa.array(robots, pa.int32()), pa.array(lives, pa.int32()), pa.array(ticks, pa.int32()),
+                           pa.array(rounds, pa.int32()), pa.array(finals), pa.array(walls, pa.int64()),
+                           pa.array(digests), *handed])
 
     def close(self) -> None:
         self.tick_done()
         self.stream.close()
+
+
+class TeamTrace:
+    """The rounds of a team's robots (agents/team.py), gathered a round at a time for all of
+    them and written a tick at a time: into one stream of the process (an agent process,
+    `AgentTrace(out_dir, scenario, robots)`: a restart is a new life in it), or one per
+    robot (the in-process runtime's model trace: a restart is a new file)."""
+
+    def __init__(self, team, out_dir: Path, scenario, run_id: str, per_robot: bool = False):
+        self.team = team
+        self.per_robot = per_robot
+        if per_robot:
+            self.open = lambda j: AgentTrace(out_dir, scenario, [j], run_id)
+            self.traces = {j: self.open(j) for j in team.robots}
+        else:
+            shared = AgentTrace(out_dir, scenario, team.robots, run_id)
+            self.traces = dict.fromkeys(team.robots, shared)
+        self.chunks: list[tuple] = []
+
+    def streams(self) -> list[AgentTrace]:
+        return list({id(t): t for t in self.traces.values()}.values())
+
+    def end(self, robot: int) -> None:
+        """robot's agent stopped (killed): its life's rows end here."""
+        if self.per_robot:
+            self.traces[robot].close()
+
+    def restart(self, robot: int) -> None:
+        """robot's agent is a new life."""
+        if self.per_robot:
+            self.traces[robot].close()
+            self.traces[robot] = self.open(robot)
+        else:
+            self.traces[robot].restart(robot)
+
+    def traced(self, rounds):
+        """run_steps' exchange `rounds`, each round's bests and what they were handed traced (StepsTeam)."""
+        def traced_rounds(bests):
+            taken = rounds(bests)
+            for j, best in bests.items():
+                self.traces[j].round_done(best, taken[j])
+            return taken
+        return traced_rounds
+
+    def rounds(self, due, rounds, finals, poses, plans, costs, handed, taking) -> None:
+        """One round time of a CPSOTeam: the robots `due` (team indices) published round
+        rounds[t] (final: finals[t]) with the team's published bests (poses, plans, costs by
+        team index); handed (slots, 3) what each slot of a taking robot was handed over."""
+        self.chunks.append((due.copy(), rounds.copy(), finals.copy(), time.monotonic_ns(), poses[due].copy(),
+                            plans[due].copy(), costs[due].copy(), np.where(taking[self.team.links.receiver, None],
+                                                                           handed, NONE)))
+
+    def tick_done(self, tick: int) -> None:
+        """The tick's rows to disk (before the controls go out)."""
+        chunks, self.chunks = self.chunks, []
+        team = self.team
+        if chunks:
+            a = team.arrays
+            same = all(len(c[0]) == len(chunks[0][0]) and (c[0] == chunks[0][0]).all() for c in chunks)
+            if same:  # every robot in every round: stacked, a robot's rows a slice
+                due = chunks[0][0]
+                rounds, finals, poses, plans, costs = (np.stack([c[i] for c in chunks]) for i in (1, 2, 4, 5, 6))
+                walls = np.array([c[3] for c in chunks], np.int64)
+                handed = np.stack([c[7] for c in chunks])
+                ticks = np.full(len(chunks), tick)
+                for t, r in enumerate(due.tolist()):
+                    j = team.robots[r]
+                    self.traces[j].rows(j, ticks, rounds[:, t], finals[:, t], walls, poses[:, t], plans[:, t],
+                                        costs[:, t], handed[:, a.slots(r)])
+            else:
+                for due, rounds, finals, wall, poses, plans, costs, handed in chunks:
+                    for t, r in enumerate(due.tolist()):
+                        j = team.robots[r]
+                        self.traces[j].rows(j, [tick], rounds[t:t + 1], finals[t:t + 1], [wall], poses[t:t + 1],
+                                            plans[t:t + 1], costs[t:t + 1], handed[a.slots(r)][None])
+        for trace in self.streams():
+            trace.tick_done()
+
+    def close(self) -> None:
+        for trace in self.streams():
+            trace.close()
 
 
 class PlantTrace:
@@ -240,20 +341,26 @@ class PlantTrace:
 # ---------------------------------------------------------------- reading
 @dataclass
 class Stream:
-    """One stream read back: its metadata, its columns as numpy arrays, and whether it ended cleanly."""
+    """One stream read back (or one robot's life in an agent process's stream): its
+    metadata, its columns as numpy arrays, and whether it ended cleanly."""
 
     path: Path
     meta: dict
     columns: dict = field(default_factory=dict)
     complete: bool = True  # False: cut short (a killed process), the complete batches kept
+    label: str = ""  # how messages name it (default: the file's name)
+
+    def __post_init__(self):
+        self.label = self.label or self.path.name
 
     @property
     def rows(self) -> int:
         return len(self.columns["tick"])
 
 
-def read_stream(path: Path) -> Stream:
-    """A stream's complete batches (a torn last batch, from a killed writer, is left out)."""
+def _read_table(path: Path) -> tuple[dict, pa.Table, bool]:
+    """A stream's metadata, its complete batches (a torn last batch, from a killed writer,
+    is left out) and whether it ended cleanly."""
     try:
         f = open(path, "rb")
     except OSError as e:
@@ -279,21 +386,60 @@ def read_stream(path: Path) -> Stream:
             complete = False
     if meta.get("format") != FORMAT:
         raise TraceError(f"{path}: not a {FORMAT} (schema metadata format={meta.get('format')!r})")
-    table = pa.Table.from_batches(batches, schema=schema)
+    return meta, pa.Table.from_batches(batches, schema=schema), complete
+
+
+def _columns(path: Path, table: pa.Table, width: int | None) -> dict:
+    """A table's columns as numpy arrays, its list columns (n, width) (a fixed-size list's own
+    width when `width` is None)."""
     columns = {}
-    for name in schema.names:
+    for name in table.schema.names:
         col = table.column(name)
         if pa.types.is_fixed_size_list(col.type) or pa.types.is_list(col.type):
-            width = col.type.list_size if pa.types.is_fixed_size_list(col.type) else len(json.loads(meta["neighbours"]))
+            w = col.type.list_size if pa.types.is_fixed_size_list(col.type) else width
             flat = col.combine_chunks().flatten().to_numpy(zero_copy_only=False) if len(col) else np.zeros(0, np.int64)
-            if flat.size != len(col) * width:
-                raise TraceError(f"{path}: column {name} does not hold {width} values a row")
-            columns[name] = np.asarray(flat).reshape(len(col), width)
+            if flat.size != len(col) * w:
+                raise TraceError(f"{path}: column {name} does not hold {w} values a row")
+            columns[name] = np.asarray(flat).reshape(len(col), w)
         elif pa.types.is_string(col.type):
             columns[name] = col.to_pylist()
         else:
             columns[name] = col.to_numpy()
-    return Stream(path, meta, columns, complete)
+    return columns
+
+
+def read_stream(path: Path) -> Stream:
+    """A stream read back whole: the plant's, or an agent process's of one robot."""
+    meta, table, complete = _read_table(path)
+    width = None
+    if "neighbours" in meta:
+        neighbours = json.loads(meta["neighbours"])
+        if len(neighbours) != 1:
+            raise TraceError(f"{path}: a stream of {len(neighbours)} robots: read it by robot (read)")
+        width = len(next(iter(neighbours.values())))
+    return Stream(path, meta, _columns(path, table, width), complete)
+
+
+def agent_lives(path: Path) -> list[Stream]:
+    """An agent process's stream split into each robot's lives (in the order of its rows),
+    each a Stream of its own with the metadata of one robot: robot, neighbours and life."""
+    meta, table, complete = _read_table(path)
+    try:
+        neighbours = {int(j): list(nb) for j, nb in json.loads(meta["neighbours"]).items()}
+    except (KeyError, ValueError, TypeError, AttributeError) as e:
+        raise TraceError(f"{path}: its metadata has no neighbours of its robots ({e})") from None
+    if "robot" not in table.schema.names or "life" not in table.schema.names:
+        raise TraceError(f"{path}: no robot and life columns: written by another version of the trace format")
+    robots = table.column("robot").to_numpy()
+    lives = table.column("life").to_numpy()
+    out = []
+    for j in neighbours:
+        for life in np.unique(lives[robots == j]).tolist() or ([0] if len(neighbours) == 1 else []):
+            rows = np.flatnonzero((robots == j) & (lives == life))
+            sub = {**meta, "robot": str(j), "neighbours": json.dumps(neighbours[j]), "life": str(life)}
+            label = path.name if len(neighbours) == 1 else f"{path.name} (robot {j}, life {life})"
+            out.append(Stream(path, sub, _columns(path, table.take(rows), len(neighbours[j])), complete, label))
+    return out
 
 
 @dataclass
@@ -310,6 +456,18 @@ class Trace:
         return self.plant.complete and all(s.complete for lives in self.lives.values() for s in lives)
 
 
+def _stream_order(path: Path) -> tuple | None:
+    """agent-<j>-<n> or agents-<a>-<b>-<n>: (first robot, n) to sort by; None for another name."""
+    parts = path.stem.split("-")
+    if not all(x.isdigit() for x in parts[1:]):
+        return None
+    if parts[0] == "agent" and len(parts) == 3:
+        return int(parts[1]), int(parts[2])
+    if parts[0] == "agents" and len(parts) == 4:
+        return int(parts[1]), int(parts[3])
+    return None
+
+
 def read(run_dir: Path) -> Trace:
     """RUN_DIR/trace, every stream in it (TraceError if there is none or one cannot be read)."""
     folder = Path(run_dir) / TRACE_DIR
@@ -318,11 +476,11 @@ def read(run_dir: Path) -> Trace:
     plant = read_stream(folder / "plant.arrows")
     lives: dict[int, list[Stream]] = {}
     ignored = []
-    names = [p for p in folder.glob("agent-*-*.arrows") if all(x.isdigit() for x in p.stem.split("-")[1:])]
-    for path in sorted(names, key=lambda p: tuple(int(x) for x in p.stem.split("-")[1:])):
-        s = read_stream(path)
-        if s.meta.get("run") != plant.meta.get("run"):  # roles started by hand into a folder used before
-            ignored.append(f"{path.name} (run {s.meta.get('run')!r}, the plant's {plant.meta.get('run')!r})")
-            continue
-        lives.setdefault(int(s.meta["robot"]), []).append(s)
+    names = [p for p in folder.glob("agent*-*.arrows") if _stream_order(p) is not None]
+    for path in sorted(names, key=_stream_order):
+        for s in agent_lives(path):
+            if s.meta.get("run") != plant.meta.get("run"):  # roles started by hand into a folder used before
+                ignored.append(f"{s.label} (run {s.meta.get('run')!r}, the plant's {plant.meta.get('run')!r})")
+                continue
+            lives.setdefault(int(s.meta["robot"]), []).append(s)
     return Trace(folder, plant, lives, ignored)

@@ -146,7 +146,8 @@ class ZenohBus:
         self._next = 0  # the channel to look at first: taken in turn, none starves
         self._publishers: dict[str, object] = {}
         self._alive = collections.deque()  # liveliness changes (name, is_alive), from Zenoh's thread
-        self._keep: list = []  # tokens and the liveliness subscriber, alive as long as the bus
+        self._keep: list = []  # the liveliness subscriber, alive as long as the bus
+        self._tokens: dict[str, object] = {}  # the liveliness tokens declared, by name
         self._wake = b"\xc1wake" + secrets.token_bytes(8)  # 0xc1: never the start of a msgpack message
         self._blocked: str | None = None  # the full key of the channel the main thread waits on
         self._alarm = Alarm(self._wake_up)
@@ -165,7 +166,14 @@ class ZenohBus:
         self._keep.append(self.session.liveliness().declare_subscriber(self.prefix + pattern, changed, history=True))
 
     def declare_alive(self, name: str) -> None:
-        self._keep.append(self.session.liveliness().declare_token(self.prefix + liveliness.key(name)))
+        if name not in self._tokens:
+            self._tokens[name] = self.session.liveliness().declare_token(self.prefix + liveliness.key(name))
+
+    def retract_alive(self, name: str) -> None:
+        """Undeclare a token declared here (a robot of a process of several that stops)."""
+        token = self._tokens.pop(name, None)
+        if token is not None:
+            token.undeclare()
 
     def publish(self, key: str, payload: bytes) -> None:
         pub = self._publishers.get(key)

@@ -45,7 +45,8 @@ def test_every_flag_sets_a_field_the_scenario_knows(tmp_path):
             "generation-time": "2", "bandwidth": "250", "queue": "4", "neighbour-seeds": "current",
             "radius": "0.1", "no-avoidance": [], "sense-radius": "1.5", "iterations": "7", "relaxation": "0.8",
             "first-step": "random", "process-noise": ["0.001", "0.002"], "measurement-noise": ["0.003", "0.004"],
-            "mismatch": "0.1", "rate-limit": ["0.5", "1.0"], "input-delay": "2", "link-schedule": str(schedule)}
+            "mismatch": "0.1", "rate-limit": ["0.5", "1.0"], "input-delay": "2", "link-schedule": str(schedule),
+            "agents-per-process": "3"}
     # --bandwidth-trace replaces --bandwidth (both at once are refused): tests/test_link_traces.py;
     # --link-trace needs sync mode and a recorded run: tests/test_replay.py
     assert set(good) | {"bandwidth-trace", "link-trace"} == {f.name for f in cli.FLAGS}
@@ -64,8 +65,8 @@ def test_every_flag_sets_a_field_the_scenario_knows(tmp_path):
     assert (sc.safety.radius, sc.safety.avoid, sc.safety.sense_radius, sc.safety.min_separation) == (0.1, False, 1.5, 0.25)
     assert net.faults.default == LinkParams(0.001, 0.001, "normal", 0.2, (0.1, 0.5), 250.0, 4)
     assert net.faults.schedule.path == str(schedule) and net.faults.link(0, 1).schedule.at(0) == (0.001, 0.0)
-    assert (net.kill, net.restart, net.speed, net.compute_budget, net.generation_time) == (
-        ((1, 2.0),), ((1, 3.0),), 2.0, 0.05, 0.002)
+    assert (net.kill, net.restart, net.speed, net.compute_budget, net.generation_time, net.agents_per_process) == (
+        ((1, 2.0),), ((1, 3.0),), 2.0, 0.05, 0.002, 3)
 
 
 def test_the_flags_given_as_words_parse_to_the_same_overrides():

@@ -176,9 +176,11 @@ def test_plan_waits_for_its_pose_when_the_control_comes_first(tmp_path):
 
 
 def test_recording_logs_only_final_bests(recorded):
-    """Hundreds of Best messages per tick, but none of them becomes a row of its own."""
+    """Each robot's warm start and final best of every tick reach the recorder (its rounds
+    between stay with its team), and none of them becomes a row of its own."""
     sc, path, messages = recorded
-    assert sum(type(msg) is Best for msg in messages) > sc.ticks * sc.swarm.generations * sc.robots
+    bests = [msg for msg in messages if type(msg) is Best]
+    assert len(bests) == 2 * sc.ticks * sc.robots and sum(b.final for b in bests) == sc.ticks * sc.robots
     for entity, chunks in temporal(path).items():
         if not entity.startswith(("/swarm/", "/log")):  # per generation and text: checked elsewhere
             assert sum(ch.num_rows for ch in chunks) <= sc.ticks, entity

@@ -1,0 +1,93 @@
+"""A team of robots in one process (agents/team.py): CPSO's batched rounds give each robot
+the bits it gets alone, round by round through its own generator (StepsTeam, the path of
+a replayed agent), whatever the links, paces, failures and threads; and a generation is
+one compiled call for the whole team."""
+
+import numba
+import numpy as np
+import pytest
+
+from agents import cpso
+from agents.cpso_agent import CPSOAgent
+from agents.team import CPSOTeam, StepsTeam, make_team
+from broker_free_sim import scenario
+from runtime.inprocess import InProcessRun
+
+SMALL = {"swarm.particles": 12, "swarm.generations": 8}
+CASES = {
+    "paper": {},
+    "faults": {"network.faults.delay": 0.002, "network.faults.jitter": 0.001, "network.faults.drop": 0.2},
+    "bandwidth": {"network.faults.bandwidth": 120.0},
+    "ring": {"robots.count": 7, "graph.kind": "ring", "formation.pattern": "polygon"},
+    "every-3": {"swarm.exchange_every": 3},
+    "kill-restart": {"network.kill": ["1@0.3"], "network.restart": ["1@0.7"]},
+    "own-paces": {"network.generation_time": [0.0005, 0.0008, 0.0011]},  # robots at their own paces
+    "bodies": {"robots.radius": 0.03, "safety.sense_radius": 0.5},
+}
+
+
+def run(sc, team=None):
+    """metrics.csv's rows and summary's messages of an in-process run on `team`."""
+    r = InProcessRun(sc, team=team)
+    r.run()
+    return r.log.rows, r.telemetry.messages(r.plant.t)
+
+
+def scenario_of(name, **more):
+    return scenario.load("corridor" if name == "bodies" else None, {"duration": 1.0, **SMALL, **CASES[name], **more})
+
+
+@pytest.mark.parametrize("name", CASES)
+def test_the_batched_team_gives_each_robot_the_bits_of_its_own_steps(name):
+    sc = scenario_of(name)
+    robots = range(sc.robots)
+    batched = run(sc)
+    assert batched == run(sc, StepsTeam(sc, robots))  # each robot's generator, every link through its inbox
+    assert batched == run(sc, CPSOTeam(sc, robots, direct_links=False))  # batched, every link through the inboxes
+
+
+def test_threads_change_nothing():
+    sc = scenario.load(None, {"duration": 0.5, **SMALL, "robots.count": 12, "graph.kind": "ring",
+                              "formation.pattern": "polygon"})
+    before = numba.get_num_threads()
+    try:
+        numba.set_num_threads(1)
+        one = run(sc)
+        numba.set_num_threads(numba.config.NUMBA_NUM_THREADS)
+        assert numba.get_num_threads() >= 2, "the machine has one core: nothing to compare"
+        assert run(sc) == one
+    finally:
+        numba.set_num_threads(before)
+
+
+def test_a_generation_is_one_compiled_call_for_the_team_and_no_robots_python(monkeypatch):
+    """Perfect links, one pace: per tick, G calls of the kernel, each for every robot, and
+    no robot's own round, plan or receive in between (their in-memory links are the team's)."""
+    sc = scenario.load(None, {"duration": 0.3, **SMALL, "robots.count": 6, "graph.kind": "ring",
+                              "formation.pattern": "polygon"})
+    team = make_team(sc, range(sc.robots))
+    assert isinstance(team, CPSOTeam) and team.any_direct
+    calls = []
+    for name in ("team_generation", "robot_generations"):
+        real = getattr(cpso, name)
+        monkeypatch.setattr(cpso, name, lambda which, *rest, _real=real: (calls.append(len(which)), _real(which, *rest)))
+    for method in ("round", "receive", "plan_now"):
+        monkeypatch.setattr(CPSOAgent, method, lambda *a, **k: pytest.fail("a robot's own Python between generations"))
+    r = InProcessRun(sc, team=team)
+    r.run()
+    assert calls == [sc.robots] * (sc.ticks * sc.swarm.generations)
+
+
+def test_a_restarted_robot_in_a_team_starts_cold():
+    """After its restart robot 1 is a new agent: its sequence numbers start again and it holds
+    no neighbour's plan older than its restart."""
+    sc = scenario_of("kill-restart", duration=1.0)
+    r = InProcessRun(sc)
+    seqs = []
+    while not r.plant.done:
+        r.tick()
+        seqs.append(r.team.controller(1).seq)
+    kill, restart = 3, 7  # ticks (0.3 s, 0.7 s)
+    assert seqs[kill - 1] == kill * (SMALL["swarm.generations"] + 1)
+    assert seqs[kill:restart] == [seqs[kill - 1]] * (restart - kill)  # it sent nothing while killed
+    assert seqs[restart] == SMALL["swarm.generations"] + 1  # its first tick back, numbered from 1
