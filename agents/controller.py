@@ -108,6 +108,7 @@ class StepArrays:
         self.nb_stamp = np.empty((e, 2), np.int64)  # (tick, round) of the plan held, (-1, -1): none
         self.seq = np.zeros(m, np.int64)  # each robot's last message's sequence number
         self.sent = np.zeros(m, np.int64)  # the bests each robot published this tick
+        self.compute_s = np.zeros(m)  # each robot's compute time this tick (its share of a team's calls)
         for r in range(m):
             self.reset(r)
 
@@ -124,6 +125,7 @@ class StepArrays:
         self.nb_stamp[s] = -1
         self.seq[r] = 0
         self.sent[r] = 0
+        self.compute_s[r] = 0.0
 
 
 class DistributedController:
@@ -164,7 +166,6 @@ class DistributedController:
         self.tick = 0
         self.last_costs = np.zeros(0)
         self.last_spreads = np.zeros(0)
-        self.compute_s = 0.0
         self._pose = arrays.pose[index]  # the step's pose and reference over the horizon (N, 3)
         self._ref = arrays.ref[index]
         self._sent_pose = self._pose.copy()
@@ -179,6 +180,15 @@ class DistributedController:
     def sent(self) -> int:
         """The bests sent this tick."""
         return int(self.arrays.sent[self.index])
+
+    @property
+    def compute_s(self) -> float:
+        """The step's compute time so far (in a team: its share of each call for them all)."""
+        return float(self.arrays.compute_s[self.index])
+
+    @compute_s.setter
+    def compute_s(self, seconds: float) -> None:
+        self.arrays.compute_s[self.index] = seconds
 
     # -- what a controller implements ------------------------------------------------
     def begin(self, tick: int, warm: np.ndarray) -> None:
@@ -225,6 +235,11 @@ class DistributedController:
         ages = self.tick - np.maximum(self.nb_stamp[:, 0], 0)
         self.nb_shifts[:] = [self.shift_of_age(int(a)) for a in ages]
 
+    def reference_of(self, tick: int) -> np.ndarray:
+        """The reference over the horizon (N, 3) of a step at `tick`: the same for every robot."""
+        sc = self.scenario
+        return sc.reference.poses(tick * sc.dt + self.horizon_times)
+
     def neighbour_states(self) -> np.ndarray:
         """The neighbours' predicted states (n, N, 3) from the plans held (zeros where none is usable)."""
         mpc = self.scenario.mpc
@@ -264,22 +279,26 @@ class DistributedController:
     def sense(self, state: State) -> None:
         """The robots the plant says this one senses, as tracks at constant velocity
         (broker_free_sim/sensing.py)."""
+        if not len(state.sensed_ids) and not self.tracks.seen:  # none sensed, none remembered: no tracks
+            if len(self.sensed):
+                self.sensed, self.sensed_nb = self.sensed[:0], self.sensed_nb[:0]
+            return
         self.sensed = self.tracks.predict(state.tick, state.sensed_ids, state.sensed)
         self.sensed_nb = np.array([self.nb_index.get(int(i), -1) for i in state.sensed_ids], np.int64)
 
     # -- one control step, in phases (the generator below, and a team's batched rounds) --
-    def open_step(self, state: State) -> None:
+    def open_step(self, state: State, ref: np.ndarray | None = None) -> None:
         """Tick state.tick from state.pose: the step's pose, reference, sensing and plans
-        held set up, and its round-0 plan, the warm start (the last plan shifted by one input)."""
+        held set up, and its round-0 plan, the warm start (the last plan shifted by one input).
+        ref: the reference over the horizon (`reference_of`), where a team has it for all."""
         t0 = time.perf_counter()
-        sc = self.scenario
         tick = self.tick = state.tick
         self.arrays.sent[self.index] = 0
         self.age_plans()
         self.sense(state)
         self._pose[:] = state.pose
         self._sent_pose = self._pose.copy()  # what the step's bests carry: the view is the next step's
-        self._ref[:] = sc.reference.poses(tick * sc.dt + self.horizon_times)
+        self._ref[:] = self.reference_of(tick) if ref is None else ref
         self._warm = shift_plan(self.plan) if tick > 0 else self.plan.copy()
         self.compute_s = time.perf_counter() - t0
 

@@ -41,8 +41,8 @@ from typing import NamedTuple
 import numpy as np
 from numba import njit, prange
 
-from broker_free_sim.cost import coupling, keep_clear_of, swarm_cost_into
-from broker_free_sim.model import rollout_swarm_into
+from broker_free_sim.cost import coupling_into, keep_clear_of, swarm_cost_scratch
+from broker_free_sim.model import rollout_swarm_into, shift_plan_into
 from broker_free_sim.passing import with_ghosts
 from broker_free_sim.streams import SWARM_INIT, SWARM_MOVE, absorb, stream_key, uniform53, uniform_pair
 
@@ -127,6 +127,50 @@ def initial_swarm_into(state: SwarmState, seeds, lo, hi, key) -> None:
     state.best = 0
 
 
+NEIGHBOUR_SEED_RULES = ("newest", "current", "none")  # swarm.neighbour_seeds, as the kernel takes it (its index)
+
+
+@njit(cache=True)
+def initial_swarms_into(which, seed, tick, robots, x, v, pbest, pbest_cost, best, lo, hi, warm, nb_ptr, nb_plans,
+                        nb_stamp, nb_shifts, rule, seeded):
+    """The first swarm of the tick of each robot in `which` (team indices), into the team's
+    arrays (initial_swarm_into's, in one call): its uniform particles from the stream
+    (seed, SWARM_INIT, robot, tick), then, if `seeded`, its warm start warm[r] and the
+    neighbours' bests held by the rule NEIGHBOUR_SEED_RULES[rule] (paper 2.1.1,
+    swarm.neighbour_seeds): "newest", each usable one advanced to the tick as a warm start
+    is (in lockstep, its warm start of this tick); "current", only those of this tick."""
+    d = x.shape[1]
+    n = x.shape[2]
+    shifted = np.empty(d)
+    for t in range(which.shape[0]):
+        r = which[t]
+        xr = x[r]
+        uniform_positions_into(xr, lo, hi, stream_key(seed, np.uint64(SWARM_INIT), np.uint64(robots[r]),
+                                                      np.uint64(tick), np.uint64(0)))
+        if seeded:
+            column = 0
+            for e in range(nb_ptr[r] - 1, nb_ptr[r + 1]):  # e = nb_ptr[r] - 1: the own warm start first
+                if column >= n:
+                    break
+                if e < nb_ptr[r]:
+                    source = warm[r]
+                else:
+                    if rule == 2 or nb_stamp[e, 0] < 0 or nb_shifts[e] < 0 or (rule == 1 and nb_stamp[e, 0] != tick):
+                        continue
+                    if rule == 0:
+                        shift_plan_into(nb_plans[e], nb_shifts[e], shifted)
+                        source = shifted
+                    else:
+                        source = nb_plans[e]
+                for i in range(d):
+                    xr[i, column] = min(max(source[i], lo[i]), hi[i])
+                column += 1
+        v[r] = 0.0
+        pbest[r] = xr
+        pbest_cost[r] = np.inf
+        best[r] = 0
+
+
 def initial_swarm(seeds, lo, hi, particles: int, key) -> SwarmState:
     """A new swarm of `particles` (initial_swarm_into), its uniform particles from the stream `key`."""
     d = lo.shape[0]
@@ -198,18 +242,25 @@ def neighbour_states(poses, plans, shifts, dt, n_states):
     A plan `shift` prediction steps old is advanced by `shift` states (holding the last);
     a negative shift marks a neighbour with no usable plan (its states stay zero).
     """
+    out = np.empty((plans.shape[0], n_states, 3))
+    neighbour_states_into(poses, plans, shifts, dt, out, np.empty((n_states, 3, 1)))
+    return out
+
+
+@njit(cache=True)
+def neighbour_states_into(poses, plans, shifts, dt, out, buf):
+    """neighbour_states into out (n, N, 3), rolled out in buf (N, 3, 1)."""
     n, d = plans.shape
-    out = np.zeros((n, n_states, 3))
-    buf = np.empty((n_states, 3, 1))
+    n_states = out.shape[1]
     for i in range(n):
         if shifts[i] < 0:
+            out[i] = 0.0
             continue
         rollout_swarm_into(poses[i], plans[i].reshape(d, 1), dt, buf)
         for k in range(n_states):
             src = min(k + shifts[i], n_states - 1)
             for c in range(3):
                 out[i, k, c] = buf[src, c, 0]
-    return out
 
 
 @njit(cache=True, inline="always")  # inlined into team_generation
@@ -226,8 +277,18 @@ def cost_context(pose, ref, nb_poses, nb_plans, nb_shifts, nb_offsets, sensed, s
     weights (safety.Safety.kernel_weights); the ghosts' parameters (broker_free_sim/passing.py
     ghost_params; zeros: none); the cost's dT, P and Q.
     """
-    nb_states = neighbour_states(nb_poses, nb_plans, nb_shifts, dt, ref.shape[0])
-    coupling_terms = coupling(ref, P, Q, nb_states, nb_offsets, nb_shifts >= 0)
+    n = ref.shape[0]
+    nb_states = neighbour_states(nb_poses, nb_plans, nb_shifts, dt, n)
+    return cost_context_of(nb_states, pose, ref, nb_shifts, nb_offsets, sensed, sensed_nb, keep_clear_weights,
+                           passing, P, Q, np.empty(3), np.empty((n, 3)), np.empty((n, 3)))
+
+
+@njit(cache=True, inline="always")
+def cost_context_of(nb_states, pose, ref, nb_shifts, nb_offsets, sensed, sensed_nb, keep_clear_weights, passing, P, Q,
+                    a, b, e):
+    """cost_context from the neighbours' predicted states (n, N, 3) already rolled out, the
+    Coupling terms' arrays in a (3,) and b (N, 3), e (N, 3) their work space."""
+    coupling_terms = coupling_into(ref, P, Q, nb_states, nb_offsets, nb_shifts >= 0, a, b, e)
     avoided = with_ghosts(keep_clear_of(nb_states, nb_shifts, sensed, sensed_nb, keep_clear_weights), pose, passing)
     return coupling_terms, avoided
 
@@ -271,23 +332,32 @@ class TeamInputs(NamedTuple):
     vmax: np.ndarray
     costs: np.ndarray  # (R, G) out: the global best's cost after each generation
     spreads: np.ndarray  # (R, G) out: the spread of the positions each generation evaluated
+    scratch: np.ndarray  # (R, 6, P) each robot's rollout states and costs,
+    nb_states: np.ndarray  # (E, N, 3) its neighbours' predicted states,
+    work: np.ndarray  # (R, 2N + 1, 3) its coupling terms A, B and their errors, and
+    rollout: np.ndarray  # (R, N, 3, 1) a neighbour's plan rolled out: a generation's work space
 
 
 @njit(cache=True, nogil=True)
 def robot_generation(r, g, w, do_move, seed, tick, robots, best, x, v, pbest, pbest_cost, pose, ref, offset, nb_ptr,
                      nb_poses, nb_plans, nb_shifts, nb_offsets, sensed_ptr, sensed, sensed_nb, obstacles,
-                     keep_clear_weights, passing, dt, P, Q, c1, c2, lo, hi, vmax, costs, spreads):
+                     keep_clear_weights, passing, dt, P, Q, c1, c2, lo, hi, vmax, costs, spreads, scratch, nb_states,
+                     work, rollout):
     """Generation g of robot r (the team's index): evaluate its swarm against the
     neighbours' bests it holds, update its bests and, if do_move, move it."""
     a, b = nb_ptr[r], nb_ptr[r + 1]
     s, e = sensed_ptr[r], sensed_ptr[r + 1]
-    coupling_terms, avoided = cost_context(pose[r], ref[r], nb_poses[a:b], nb_plans[a:b], nb_shifts[a:b],
-                                           nb_offsets[a:b], sensed[s:e], sensed_nb[s:e], keep_clear_weights, passing,
-                                           dt, P, Q)
+    n = ref.shape[1]
+    space, terms = scratch[r], work[r]
+    states = nb_states[a:b]
+    neighbour_states_into(nb_poses[a:b], nb_plans[a:b], nb_shifts[a:b], dt, states, rollout[r])
+    coupling_terms, avoided = cost_context_of(states, pose[r], ref[r], nb_shifts[a:b], nb_offsets[a:b], sensed[s:e],
+                                              sensed_nb[s:e], keep_clear_weights, passing, P, Q, terms[0],
+                                              terms[1:n + 1], terms[n + 1:])
     xr = x[r]
-    evaluated = np.empty(xr.shape[1])
-    swarm_cost_into(pose[r], xr, dt, ref[r], offset[r], coupling_terms, avoided, obstacles, keep_clear_weights,
-                    evaluated)
+    evaluated = space[5]
+    swarm_cost_scratch(pose[r], xr, dt, ref[r], offset[r], coupling_terms, avoided, obstacles, keep_clear_weights,
+                       evaluated, space[:5])
     spreads[r, g - 1] = _spread(xr)
     best[r] = _update_bests(xr, pbest[r], pbest_cost[r], evaluated, best[r])
     costs[r, g - 1] = pbest_cost[r, best[r]]

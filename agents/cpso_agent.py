@@ -17,8 +17,7 @@ import numpy as np
 
 from agents import cpso
 from agents.controller import DistributedController, StepArrays
-from broker_free_sim import streams
-from broker_free_sim.model import rollout, shift_plan
+from broker_free_sim.model import rollout
 
 
 class CPSOArrays(StepArrays):
@@ -35,11 +34,18 @@ class CPSOArrays(StepArrays):
         self.pbest_cost = np.full((m, p), np.inf)
         self.best = np.zeros(m, np.int64)
         self.costs, self.spreads = np.zeros((m, g)), np.zeros((m, g))
+        self.scratch = np.zeros((m, 6, p))  # the kernel's work space: each robot's rollout states and costs
+        self.nb_states = np.zeros((len(self.senders), sc.mpc.horizon, 3))  # its neighbours' predicted states,
+        self.work = np.zeros((m, 2 * sc.mpc.horizon + 1, 3))  # its coupling terms A and B and their errors
+        self.rollout = np.zeros((m, sc.mpc.horizon, 3, 1))  # and one neighbour's plan rolled out
         self.sensed_ptr = np.zeros(m + 1, np.int64)
         self.sensed = np.zeros((0, sc.mpc.horizon, 2))
         self.sensed_nb = np.zeros(0, np.int64)
         self.inertia = np.array([cpso.inertia(k, sc.swarm.generations, sc.swarm.inertia_start, sc.swarm.inertia_end)
                                  for k in range(1, sc.rounds + 1)])
+        self.warm = np.zeros((m, d))  # each robot's warm start of the step
+        mpc = sc.mpc
+        self.lo, self.hi = cpso.bounds(mpc.horizon, mpc.v_max, mpc.omega_max)
 
     def gather_sensed(self, controllers) -> None:
         """The table of sensed robots' tracks from each robot's own (DistributedController.sense)."""
@@ -60,7 +66,20 @@ class CPSOArrays(StepArrays):
             nb_offsets=self.nb_offsets, sensed_ptr=self.sensed_ptr, sensed=self.sensed, sensed_nb=self.sensed_nb,
             obstacles=c.obstacles, keep_clear_weights=c.keep_clear_weights, passing=c.passing,
             dt=self.scenario.mpc.prediction_dt, P=c.P, Q=c.Q, c1=sw.c1, c2=sw.c2, lo=b.lo, hi=b.hi, vmax=b.vmax,
-            costs=self.costs, spreads=self.spreads)
+            costs=self.costs, spreads=self.spreads, scratch=self.scratch, nb_states=self.nb_states, work=self.work,
+            rollout=self.rollout)
+
+    def seed_swarms(self, which: np.ndarray, tick: int) -> None:
+        """The tick's first swarm of each robot in `which`, in one call (agents/cpso.py
+        initial_swarms_into): seeded with its warm start (`warm`, set by each robot's begin)
+        and the neighbours' bests by swarm.neighbour_seeds, but at the first step with
+        first_step = "random" (no plan of before to seed with: every particle drawn)."""
+        sw = self.scenario.swarm
+        seeded = not (tick == 0 and sw.first_step == "random")
+        cpso.initial_swarms_into(which, np.uint64(self.scenario.seed), tick, self.robots, self.x, self.v, self.pbest,
+                                 self.pbest_cost, self.best, self.lo, self.hi, self.warm, self.nb_ptr, self.nb_plans,
+                                 self.nb_stamp, self.nb_shifts, cpso.NEIGHBOUR_SEED_RULES.index(sw.neighbour_seeds),
+                                 seeded)
 
     def gbest(self, r: int) -> np.ndarray:
         return self.pbest[r, :, self.best[r]].copy()
@@ -81,14 +100,10 @@ class CPSOAgent(DistributedController):
         self._inputs: cpso.TeamInputs | None = None
 
     def begin(self, tick, warm) -> None:
-        a, r = self.arrays, self.index
-        if tick == 0 and self.scenario.swarm.first_step == "random":
-            seeds = []  # every particle drawn: no plan of before to seed with
-        else:
-            seeds = [warm] + self.neighbour_seeds(tick)
-        key = streams.key(self.scenario.seed, streams.SWARM_INIT, self.robot, tick)
-        cpso.initial_swarm_into(self.swarm, seeds, self.bounds.lo, self.bounds.hi, key)
-        a.best[r] = 0
+        """The tick's first swarm: its warm start (set as the arrays' warm[r]), the
+        neighbours' bests and uniform particles (CPSOArrays.seed_swarms)."""
+        self.arrays.warm[self.index] = warm
+        self.arrays.seed_swarms(self._which, tick)
 
     def round(self, g: int, last: int) -> tuple[float, float]:
         """Generation g alone: evaluate, update the bests, move (not after the last)."""
@@ -102,17 +117,14 @@ class CPSOAgent(DistributedController):
     def plan_now(self) -> tuple[np.ndarray, float]:
         return self.arrays.gbest(self.index), self.arrays.gbest_cost(self.index)
 
+    def predictions(self) -> np.ndarray:
+        """The neighbours' predicted positions (n, N, 2) the last generation was evaluated
+        against (the kernel rolled them out into the arrays' nb_states); NaN for a neighbour
+        no longer predicted."""
+        states = self.arrays.nb_states[self.arrays.slots(self.index), :, :2].copy()
+        states[self.nb_shifts < 0] = np.nan
+        return states
+
     def endpoints(self) -> np.ndarray:
         """Where the swarm's particles end the horizon (the recording draws them)."""
         return rollout(self._pose, self.swarm.positions(), self.scenario.mpc.prediction_dt)[:, -1, :2]
-
-    def neighbour_seeds(self, tick: int) -> list[np.ndarray]:
-        """The neighbours' bests that join the own warm start in the first swarm of the tick
-        (paper 2.1.1, swarm.neighbour_seeds): "newest", each neighbour's newest best advanced
-        to this tick as a warm start is (in lockstep, its warm start of this tick); "current",
-        only those of this tick; "none"."""
-        rule = self.scenario.swarm.neighbour_seeds
-        held = [(k, int(t)) for k, t in enumerate(self.nb_stamp[:, 0]) if t >= 0 and self.nb_shifts[k] >= 0]
-        if rule == "newest":
-            return [shift_plan(self.nb_plans[k], int(self.nb_shifts[k])) for k, _ in held]
-        return [self.nb_plans[k].copy() for k, t in held if t == tick] if rule == "current" else []

@@ -41,10 +41,17 @@ def errors_into(states, ref, offset, out):
 def coupling(ref, weights_p, weights_q, nb_states, nb_offsets, nb_active):
     """The particle-independent part of eq. 8: Coupling(A (3,), B (N, 3), C) over the active neighbours."""
     n_states = ref.shape[0]
-    a = np.empty(3)
-    b = np.zeros((n_states, 3))
+    return coupling_into(ref, weights_p, weights_q, nb_states, nb_offsets, nb_active, np.empty(3),
+                         np.empty((n_states, 3)), np.empty((n_states, 3)))
+
+
+@njit(cache=True)
+def coupling_into(ref, weights_p, weights_q, nb_states, nb_offsets, nb_active, a, b, e):
+    """coupling, its A (3,) and B (N, 3) into a and b, e (N, 3) its work space: a team's
+    kernel keeps them per robot, allocated once."""
+    n_states = ref.shape[0]
+    b[:] = 0.0
     c = 0.0
-    e = np.empty((n_states, 3))
     n = 0
     for i in range(nb_states.shape[0]):
         if not nb_active[i]:
@@ -157,19 +164,26 @@ def swarm_cost_into(pose, plans, dt, ref, offset, coupling_terms, avoided, obsta
     safety.Safety.kernel_obstacles() and kernel_weights(). The loops over particles are
     innermost and branch-free so that they vectorise.
     """
+    swarm_cost_scratch(pose, plans, dt, ref, offset, coupling_terms, avoided, obstacles, keep_clear_weights, out,
+                       np.empty((5, plans.shape[1])))
+
+
+@njit(cache=True)
+def swarm_cost_scratch(pose, plans, dt, ref, offset, coupling_terms, avoided, obstacles, keep_clear_weights, out,
+                       scratch):
+    """swarm_cost_into with the rollout's states (x, y, heading and its cosine and sine, each
+    (P,)) in `scratch` (5, P): a team's kernel keeps one per robot, allocated once."""
     d, n_particles = plans.shape
     h = d // 2
     a, b, c = coupling_terms.quadratic, coupling_terms.linear, coupling_terms.constant
-    x = np.full(n_particles, pose[0])
-    y = np.full(n_particles, pose[1])
-    th = np.full(n_particles, pose[2])
-    cth = np.full(n_particles, math.cos(pose[2]))
-    sth = np.full(n_particles, math.sin(pose[2]))
+    x, y, th, cth, sth = scratch[0], scratch[1], scratch[2], scratch[3], scratch[4]
+    c0, s0 = math.cos(pose[2]), math.sin(pose[2])
     ex = ref[0, 0] + offset[0] - pose[0]
     ey = ref[0, 1] + offset[1] - pose[1]
     et = wrap_angle(ref[0, 2] - pose[2])
     j0 = c + (a[0] * ex - b[0, 0]) * ex + (a[1] * ey - b[0, 1]) * ey + (a[2] * et - b[0, 2]) * et
     for p in range(n_particles):
+        x[p], y[p], th[p], cth[p], sth[p] = pose[0], pose[1], pose[2], c0, s0
         out[p] = j0
     ax, ay, at = a[0], a[1], a[2]  # locals: loads the vectoriser need not re-check for aliasing
     no_gradient = x[:0]  # an empty view (allocates nothing): keep_clear_into adds no gradient

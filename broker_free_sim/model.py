@@ -113,7 +113,16 @@ def rollout(pose, plans, dt) -> np.ndarray:
 
 def shift_plan(plan: np.ndarray, steps: int = 1) -> np.ndarray:
     """Warm start: drop the first `steps` inputs of each channel and repeat the last one."""
+    out = np.empty(plan.shape[0])
+    shift_plan_into(np.asarray(plan, float), steps, out)
+    return out
+
+
+@njit(cache=True)
+def shift_plan_into(plan, steps, out):
+    """shift_plan into out (D,): compiled, for the kernels that seed a team's swarms."""
     h = plan.shape[0] // 2
-    v, w = plan[:h], plan[h:]
     n = min(steps, h - 1)
-    return np.concatenate([v[n:], np.repeat(v[-1:], n), w[n:], np.repeat(w[-1:], n)])
+    for c in range(2):
+        for k in range(h):
+            out[c * h + k] = plan[c * h + min(k + n, h - 1)]

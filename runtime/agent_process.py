@@ -73,9 +73,12 @@ class Exchange:
         `robots` (those that ran it), so that every message is counted in the telemetry of
         its own tick (as in-process). They were sent with the neighbours' controls: a round
         trip at most, bounded anyway."""
-        proc = self.proc
+        proc, ran = self.proc, set(robots)
+
+        def ran_it(i: int) -> bool:  # a neighbour here ran the tick if it has a control of it
+            return i in ran if i in proc.here else proc.running(i)
         for j in robots:
-            proc.wait(lambda: proc.inbox[j].finals_pending(tick, proc.running), tick, j)
+            proc.wait(lambda: proc.inbox[j].finals_pending(tick, ran_it), tick, j)
 
 
 class SyncExchange(Exchange):

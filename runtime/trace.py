@@ -182,23 +182,26 @@ class AgentTrace:
         self.stream = _Stream(path, schema)
         self.life = dict.fromkeys(robots, 0)  # each robot's life in this stream
         self.blocks: list[tuple] = []  # the tick's rows so far, in blocks of arrays
+        self.pending: dict[int, list] = {}  # and as rows of Python values (round_done), by robot
 
     def restart(self, robot: int) -> None:
         """robot, held by this process with others, is a new agent: its rows a new life."""
         self.life[robot] += 1
 
     def round_done(self, best, taken) -> None:
-        """The round of `best` (published) and the neighbours' bests handed over (None: its last round)."""
+        """The round of `best` (published) and the neighbours' bests handed over (None: its
+        last round): a row kept as Python values until the tick is done (a round's cost here
+        is on an agent's critical path)."""
         j = best.robot
         index = self.index[j]
-        handed = np.full((1, len(index), 3), NONE, np.int64)
+        handed = [[NONE, NONE, NONE] for _ in index]
         for m in taken or ():
-            k = index[m.robot]
-            if (m.tick, m.generation) > (handed[0, k, 0], handed[0, k, 1]):
-                handed[0, k] = m.tick, m.generation, m.seq
+            h = handed[index[m.robot]]
+            if (m.tick, m.generation) > (h[0], h[1]):
+                h[0], h[1], h[2] = m.tick, m.generation, m.seq
         # a copy of the plan: a controller may reuse its array, and the digest is of what it sent
-        self.rows(j, [best.tick], [best.generation], [best.final], [time.monotonic_ns()], np.asarray(best.pose)[None],
-                  np.array(best.plan, float)[None], [best.cost], handed)
+        self.pending.setdefault(j, []).append((best.tick, best.generation, best.final, time.monotonic_ns(), best.pose,
+                                               best.plan.copy(), best.cost, handed))
 
     def rows(self, robot, ticks, rounds, finals, walls, poses, plans, costs, handed) -> None:
         """Rounds of robot's tick, as arrays, a row each: handed (rows, neighbours, 3) the
@@ -211,6 +214,11 @@ class AgentTrace:
 
     def tick_done(self) -> None:
         """The tick's rows to disk (before its controls are published)."""
+        for j, rows in self.pending.items():
+            ticks, rounds, finals, walls, poses, plans, costs, handed = zip(*rows)
+            self.rows(j, ticks, rounds, finals, walls, np.array(poses), np.array(plans), costs,
+                      np.array(handed, np.int64).reshape(len(rows), -1, 3))
+        self.pending = {}
         if not self.blocks:
             return
         blocks, self.blocks = self.blocks, []
@@ -274,36 +282,36 @@ class TeamTrace:
         return traced_rounds
 
     def rounds(self, due, rounds, finals, poses, plans, costs, handed, taking) -> None:
-        """One round time of a CPSOTeam: the robots `due` (team indices) published round
-        rounds[t] (final: finals[t]) with the team's published bests (poses, plans, costs by
-        team index); handed (slots, 3) what each slot of a taking robot was handed over."""
-        self.chunks.append((due.copy(), rounds.copy(), finals.copy(), time.monotonic_ns(), poses[due].copy(),
-                            plans[due].copy(), costs[due].copy(), np.where(taking[self.team.links.receiver, None],
-                                                                           handed, NONE)))
+        """Rounds of a CPSOTeam done: robot due[t] (a team index) published round rounds[t]
+        (final: finals[t]) with the best poses[t], plans[t], costs[t], and took its round
+        (taking, a mask by team index: a final round takes nothing); handed (slots, 3) what
+        each slot of a taking robot was handed over."""
+        self.chunks.append((due.copy(), rounds.copy(), finals.copy(), time.monotonic_ns(), np.array(poses),
+                            np.array(plans), np.array(costs), np.where(taking[self.team.links.receiver, None],
+                                                                       handed, NONE)))
 
     def tick_done(self, tick: int) -> None:
-        """The tick's rows to disk (before the controls go out)."""
+        """The tick's rows to disk (before the controls go out): each robot's rows, the
+        rounds' chunks gathered by robot in one sort (robots publish and take at their own
+        moments in a dataflow schedule)."""
         chunks, self.chunks = self.chunks, []
         team = self.team
         if chunks:
             a = team.arrays
-            same = all(len(c[0]) == len(chunks[0][0]) and (c[0] == chunks[0][0]).all() for c in chunks)
-            if same:  # every robot in every round: stacked, a robot's rows a slice
-                due = chunks[0][0]
-                rounds, finals, poses, plans, costs = (np.stack([c[i] for c in chunks]) for i in (1, 2, 4, 5, 6))
-                walls = np.array([c[3] for c in chunks], np.int64)
-                handed = np.stack([c[7] for c in chunks])
-                ticks = np.full(len(chunks), tick)
-                for t, r in enumerate(due.tolist()):
-                    j = team.robots[r]
-                    self.traces[j].rows(j, ticks, rounds[:, t], finals[:, t], walls, poses[:, t], plans[:, t],
-                                        costs[:, t], handed[:, a.slots(r)])
-            else:
-                for due, rounds, finals, wall, poses, plans, costs, handed in chunks:
-                    for t, r in enumerate(due.tolist()):
-                        j = team.robots[r]
-                        self.traces[j].rows(j, [tick], rounds[t:t + 1], finals[t:t + 1], [wall], poses[t:t + 1],
-                                            plans[t:t + 1], costs[t:t + 1], handed[a.slots(r)][None])
+            sizes = [len(c[0]) for c in chunks]
+            due = np.concatenate([c[0] for c in chunks])
+            at_chunk = np.repeat(np.arange(len(chunks)), sizes)
+            rounds, finals, poses, plans, costs = (np.concatenate([c[i] for c in chunks]) for i in (1, 2, 4, 5, 6))
+            walls = np.repeat(np.array([c[3] for c in chunks], np.int64), sizes)
+            handed = np.stack([c[7] for c in chunks])  # (chunks, slots, 3)
+            order = np.argsort(due, kind="stable")  # by robot, each robot's rows in the order they came
+            bounds = np.flatnonzero(np.diff(due[order])) + 1
+            for rows in np.split(order, bounds):
+                r = int(due[rows[0]])
+                j = team.robots[r]
+                s = a.slots(r)
+                self.traces[j].rows(j, np.full(len(rows), tick), rounds[rows], finals[rows], walls[rows], poses[rows],
+                                    plans[rows], costs[rows], handed[np.ix_(at_chunk[rows], np.arange(s.start, s.stop))])
         for trace in self.streams():
             trace.tick_done()
 

@@ -9,7 +9,8 @@ import pytest
 
 from agents import cpso
 from agents.cpso_agent import CPSOAgent
-from agents.team import CPSOTeam, StepsTeam, make_team
+from agents.cpso_team import CPSOTeam
+from agents.team import StepsTeam, make_team
 from broker_free_sim import scenario
 from runtime.inprocess import InProcessRun
 

@@ -154,14 +154,21 @@ def test_rounds_run_in_time_order_with_robots_of_different_speeds():
 @pytest.mark.parametrize("rule,expected", [("newest", 2), ("current", 1), ("none", 0)])
 def test_neighbour_seeds_are_the_newest_bests_advanced_to_the_tick(rule, expected):
     """Robot 0 at tick 5 holds robot 1's best of tick 5 and robot 2's of tick 4 (a delay held
-    back its tick-5 warm start): newest seeds with both, robot 2's shifted by one input."""
+    back its tick-5 warm start): newest seeds its first swarm with both after its own warm
+    start, robot 2's shifted by one input; current with robot 1's; none with neither (the
+    particles after the warm start are the stream's uniform ones)."""
     sc = scenario.load(None, {"swarm.neighbour_seeds": rule})
     agent = Agent(sc, 0)
     agent.tick = 5
-    plan1, plan2 = np.arange(18.0), np.arange(18.0) + 100
+    plan1, plan2 = np.linspace(-0.05, 0.05, 18), np.linspace(0.01, 0.06, 18)  # within the bounds: not clipped
     agent.receive([Best(1, 5, 0, np.zeros(3), plan1, np.nan, False, 1), Best(2, 4, 100, np.zeros(3), plan2, 0.1, True, 1)])
-    seeds = agent.neighbour_seeds(5)
-    assert len(seeds) == expected
-    if rule == "newest":
-        np.testing.assert_array_equal(seeds[0], plan1)
-        np.testing.assert_array_equal(seeds[1], np.r_[plan2[1:9], plan2[8], plan2[10:], plan2[17]])
+    agent.age_plans()
+    warm = np.full(18, 0.02)
+    agent.begin(5, warm)
+    x = agent.swarm.x
+    np.testing.assert_array_equal(x[:, 0], warm)
+    seeds = [plan1, np.r_[plan2[1:9], plan2[8], plan2[10:], plan2[17]]][:expected]
+    for k, seed in enumerate(seeds):
+        np.testing.assert_array_equal(x[:, 1 + k], seed)
+    drawn = x[:, 1 + expected]  # the next particle is a uniform draw, no neighbour's plan
+    assert not any(np.allclose(drawn, p) for p in (plan1, plan2, warm))
