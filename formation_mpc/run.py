@@ -60,6 +60,10 @@ def build_parser(prog: str = "formation-mpc run") -> argparse.ArgumentParser:
                    help="seconds to wait for the peers before tick 0 (default 30)")
     d.add_argument("--expect-logger", action="store_true",
                    help="plant role: wait for a logger role before tick 0")
+    d.add_argument("--host-roles", type=Path, metavar="ROLES.json",
+                   help="start every role of one host of a run over several machines, from one process that loads "
+                        "their modules and kernels once and forks each (the roles.json beside a plan-hosts start.sh, "
+                        "which calls this; their credentials beside it)")
     d.add_argument("--credentials", type=Path, metavar="FILE",
                    help="this role's credentials (mode 0600), made by --make-credentials for the run id")
     d.add_argument("--make-credentials", type=Path, metavar="DIR",
@@ -119,6 +123,8 @@ def main(argv=None, prog: str = "formation-mpc run") -> int:
               "can join it and steer a robot", file=sys.stderr)
     if args.role:
         return run_one_role(parser, args, sc, out, record)
+    if args.host_roles:
+        return run_host_roles(parser, args, sc, out, record)
     if args.inprocess:
         bag = out / "bag" if args.bag else None
         return then_bag(parser, args, out, inprocess_main(parser, sc, out, args.quiet, record, bag))
@@ -221,6 +227,38 @@ def inprocess_main(parser, sc, out: Path, quiet: bool, record, bag: Path | None 
         print(f"\n{parser.prog}: {e}: outputs of the completed ticks are in {out}", file=sys.stderr)
         return 128 + e.signum
     return 0
+
+
+def run_host_roles(parser, args, sc, out: Path, record) -> int:
+    """--host-roles ROLES.json: one host's roles (runtime/launcher.py run_host), after checking the file."""
+    import json
+    from runtime.credentials import CredentialsError
+    from runtime.groups import groups_of
+    from runtime.roles import parse_role
+    if not args.run_id:
+        parser.error("--host-roles needs --run-id (the same for every role of the run)")
+    try:
+        plan = json.loads(args.host_roles.read_text())
+        roles = plan["roles"]
+        for r in roles:
+            parse_role(r["role"], groups_of(sc))
+            if not isinstance(r["listen"], str) or not all(isinstance(c, str) for c in r["connect"]):
+                raise ValueError(f"role {r['role']}: listen is an endpoint, connect a list of them")
+    except OSError as e:
+        print(f"{parser.prog}: error: --host-roles {args.host_roles}: cannot read it ({e.strerror})", file=sys.stderr)
+        return 2
+    except (ValueError, KeyError, TypeError) as e:
+        print(f"{parser.prog}: error: --host-roles {args.host_roles}: not a host's roles file ({e})", file=sys.stderr)
+        return 2
+    if any(r["role"] == "logger" for r in roles) and record is None:
+        parser.error("--host-roles: the logger role needs a recording (drop --no-record)")
+    from runtime.launcher import run_host
+    try:
+        return run_host(sc, plan, args.host_roles.parent, args.run_id, out, args.quiet, record, args.ready_timeout,
+                        trace=not args.no_trace)
+    except CredentialsError as e:
+        print(f"{parser.prog}: error: {e}", file=sys.stderr)
+        return 2
 
 
 def run_one_role(parser, args, sc, out: Path, record) -> int:

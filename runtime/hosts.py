@@ -1,7 +1,9 @@
 """One description of a run over several machines: a hosts file says which role runs
 where; `formation-mpc plan-hosts HOSTS.toml SCENARIO --run-id ID --out DIR [flags]` makes
 the run's credentials and writes, per host, a folder with its roles' credentials and a
-`start.sh` that starts them with the right --listen and --connect endpoints.
+`start.sh` that starts them, each with its --listen and --connect endpoints (roles.json),
+forked from one process that loaded their modules and kernels once, as the local
+launcher does.
 
     [[host]]
     name = "a"                      # the folder of its script and credentials
@@ -11,7 +13,8 @@ the run's credentials and writes, per host, a folder with its roles' credentials
 
 Every role of the scenario (the plant, each agent:<j>) is placed on exactly one host;
 the logger is optional, and best beside the plant (a cut between them stalls the plant:
-plan_main warns). The links follow the graph, as on one machine (runtime/topology.py:
+plan_main warns). With `--agents-per-process K` the agent roles are the run's processes of
+K robots (agents:<first>-<last>, runtime/groups.py): a hosts file places those. The links follow the graph, as on one machine (runtime/topology.py:
 each agent with the plant, the logger and its neighbours; peers do not relay for each
 other): in the order of the file, each role connects to the roles it links to that come
 before it, so each link is made once, by the later role, and a role started before the
@@ -28,6 +31,7 @@ On one machine the hand-over is kept: it makes the loopback step about 10 % fast
 from __future__ import annotations
 
 import ipaddress
+import json
 import re
 import shlex
 import sys
@@ -178,24 +182,37 @@ def scenario_argv(scenario, args) -> list[str]:
     return ([str(scenario)] if scenario is not None else []) + cli.words(args)
 
 
-def role_command(p: Placement, run_id: str, scenario_args: list[str], extra: list[str]) -> str:
-    """The shell line that starts one role (credentials beside the script, outputs in $OUT)."""
-    words = [*scenario_args, "--role", p.role, "--run-id", run_id, *extra, "--listen", p.listen]
-    if p.connect:
-        words += ["--connect", *p.connect]
+def host_roles(placements: list[Placement], has_logger: bool) -> dict:
+    """A host's roles.json: each role with its endpoints and its credentials file (beside it)."""
+    roles = []
+    for p in placements:
+        r = {"role": p.role, "listen": p.listen, "connect": list(p.connect), "credentials": credentials_file(p.role)}
+        if p.role == "plant" and has_logger:
+            r["expect_logger"] = True
+        roles.append(r)
+    return {"roles": roles}
+
+
+def start_script(host: Host, run_id: str, scenario_args: list[str], ready_timeout: float | None,
+                 record: str | None) -> str:
+    """A host's start.sh: one process that preloads the roles' modules and kernels and forks
+    each role of roles.json from there (runtime/launcher.py run_host), as the local
+    launcher does, instead of an interpreter per role."""
+    extra = []
+    if ready_timeout is not None:
+        extra += ["--ready-timeout", repr(ready_timeout)]
+    if record:
+        extra += ["--record", record]
+    words = [*scenario_args, "--run-id", run_id, *extra]
     line = " ".join(shlex.quote(w) for w in words)
-    return f'"$PYTHON" -m formation_mpc run {line} --credentials "$HERE/{credentials_file(p.role)}" --out "$OUT"'
-
-
-def start_script(host: Host, placements: list[Placement], run_id: str, scenario_args: list[str],
-                 has_logger: bool, ready_timeout: float | None, record: str | None) -> str:
     lines = [
         "#!/bin/sh",
-        f"# formation-mpc run {run_id}: the roles of host {host.name} ({', '.join(host.roles)}).",
+        f"# formation-mpc run {run_id}: the roles of host {host.name} ({', '.join(host.roles)}), in roles.json.",
         f"# Made by formation-mpc plan-hosts. Copy this folder to {host.name} only (it holds the roles'",
         "# credentials) and run it there, where formation-mpc is installed: sh PATH/TO/THIS/start.sh",
-        f"# Outputs in $OUT (default runs/{run_id}); PYTHON (default python3) runs formation_mpc.",
-        "# Ctrl-C or SIGTERM stops every role of this host; the status is the first failure's.",
+        f"# Outputs in $OUT (default runs/{run_id}); PYTHON (default python3) runs formation_mpc. One process",
+        "# loads the roles' modules and kernels once and forks each role from there; Ctrl-C or SIGTERM stops",
+        "# every role of this host; the status is the first failure's.",
         'HERE=$(cd "$(dirname "$0")" && pwd)',
         'PYTHON=${PYTHON:-python3}',
         "# Zenoh's receive, network and accept tasks on their own threads (not handed over to one",
@@ -203,25 +220,7 @@ def start_script(host: Host, placements: list[Placement], run_id: str, scenario_
         "# hand-over a cut link stalled the whole session until the link came back (bench/hosts.py).",
         f'export ZENOH_RUNTIME="${{ZENOH_RUNTIME:-{ZENOH_RUNTIME_ACROSS_HOSTS}}}"',
         f'OUT=${{OUT:-runs/{shlex.quote(run_id)}}}',
-        'pids=""',
-        "trap 'kill -TERM $pids 2>/dev/null; wait; exit 130' INT",
-        "trap 'kill -TERM $pids 2>/dev/null; wait; exit 143' TERM",
-    ]
-    for p in placements:
-        extra = []
-        if ready_timeout is not None:
-            extra += ["--ready-timeout", repr(ready_timeout)]
-        if p.role == "plant" and has_logger:
-            extra.append("--expect-logger")
-        elif p.role == "logger" and record:
-            extra += ["--record", record]
-        lines += [role_command(p, run_id, scenario_args, extra) + " &", 'pids="$pids $!"']
-    lines += [
-        "status=0",
-        "for pid in $pids; do",
-        '  wait "$pid" || { s=$?; [ "$status" -ne 0 ] || status=$s; }',
-        "done",
-        'exit "$status"',
+        f'exec "$PYTHON" -m formation_mpc run {line} --host-roles "$HERE/roles.json" --out "$OUT"',
     ]
     return "\n".join(lines) + "\n"
 
@@ -238,8 +237,9 @@ def write_plan(hosts: list[Host], neighbours, run_id: str, scenario_args: list[s
         mine = [p for p in placements if p.host is host]
         for p in mine:
             credentials[p.role].save(folder / credentials_file(p.role))
+        (folder / "roles.json").write_text(json.dumps(host_roles(mine, has_logger), indent=2) + "\n")
         script = folder / "start.sh"
-        script.write_text(start_script(host, mine, run_id, scenario_args, has_logger, ready_timeout, record))
+        script.write_text(start_script(host, run_id, scenario_args, ready_timeout, record))
         script.chmod(0o755)
         scripts[host.name] = script
     return scripts

@@ -238,25 +238,32 @@ class Launch:
             pass
 
     def stop(self, wait_first: bool, grace_s: float = 5.0) -> None:
-        """End every child and reap it. After a completed run, or a Ctrl-C that reached
-        them all, they end by themselves first; otherwise SIGTERM at once (the plant still
-        writes the ticks done). Whatever is left after the grace time gets SIGKILL."""
-        procs = list(self.procs.values()) + self.retired
+        """End every child and reap it (stop_processes), the logger given its time to close
+        the recording."""
         self.watch_logger()
-        if wait_first:
-            deadline = time.monotonic() + grace_s
-            for p in procs:
-                p.join(max(0.0, deadline - time.monotonic()))
-            self.let_the_logger_finish()
-        for p in procs:
-            if p.exitcode is None:
-                p.terminate()
+        stop_processes(list(self.procs.values()) + self.retired, wait_first, grace_s, self.let_the_logger_finish)
+
+
+def stop_processes(procs, wait_first: bool, grace_s: float = 5.0, then=None) -> None:
+    """End every process and reap it. After a completed run, or a Ctrl-C that reached them
+    all, they end by themselves first (then: what else may finish meanwhile); otherwise
+    SIGTERM at once (the plant still writes the ticks done). Whatever is left after the
+    grace time gets SIGKILL."""
+    if wait_first:
         deadline = time.monotonic() + grace_s
         for p in procs:
             p.join(max(0.0, deadline - time.monotonic()))
-            if p.exitcode is None:
-                p.kill()
-                p.join()
+        if then is not None:
+            then()
+    for p in procs:
+        if p.exitcode is None:
+            p.terminate()
+    deadline = time.monotonic() + grace_s
+    for p in procs:
+        p.join(max(0.0, deadline - time.monotonic()))
+        if p.exitcode is None:
+            p.kill()
+            p.join()
 
 
 def trace_summary(out_dir: Path, scenario) -> dict | None:
@@ -310,4 +317,53 @@ def run_distributed(scenario, out_dir: Path, quiet: bool = False, record: Path |
         if not quiet:
             print(summary_table(summary))
             print(f"  outputs in {out_dir}")
+    return status
+
+
+def run_host(scenario, plan: dict, folder: Path, run_id: str, out_dir: Path, quiet: bool = False,
+             record: Path | None = None, ready_timeout: float = 30.0, trace: bool = True) -> int:
+    """One host's roles of a run over several machines (runtime/hosts.py: its start.sh),
+    forked from one preloaded fork server as the local launcher forks them, each with its
+    endpoints and its credentials (files in `folder`, beside the plan). The status: 0 when
+    every role ended well, else the first failure's; Ctrl-C and SIGTERM stop them all."""
+    from runtime.credentials import Credentials  # noqa: PLC0415
+    install_signal_handlers()
+    configure_zenoh_runtime()
+    roles = plan["roles"]
+    agents = [r for r in roles if r["role"] not in ("plant", "logger")]
+    threads = max(1, len(os.sched_getaffinity(0)) // max(1, len(agents)))  # this host's cores, shared by its agents
+    ctx = fork_server()
+    procs: list[tuple[str, mp.Process]] = []
+    status, wait_first = 0, False
+    try:
+        warm = ctx.Process(target=load_run_kernels, args=(scenario,), name="warm-up")  # what the cache lacks, once
+        warm.start()
+        warm.join()
+        for r in roles:
+            creds = None if r.get("credentials") is None else Credentials.load(folder / r["credentials"], run_id,
+                                                                               r["role"])
+            opts = role_options(scenario, run_id, r["listen"], r["connect"], out_dir, quiet or r["role"] != "plant",
+                                ready_timeout, r.get("expect_logger", False), record if r["role"] == "logger" else None,
+                                creds, os.getpid(), None, trace, threads=threads)
+            p = ctx.Process(target=run_role, args=(r["role"], opts), name=r["role"])
+            p.start()
+            procs.append((r["role"], p))
+        pending = dict(procs)
+        while pending:
+            wait([p.sentinel for p in pending.values()])
+            for role, p in list(pending.items()):
+                if p.exitcode is not None:
+                    del pending[role]
+                    if p.exitcode != 0 and status == 0:
+                        status = p.exitcode if p.exitcode > 0 else 128 - p.exitcode
+                        print(f"{role} (pid {p.pid}) ended: {describe_exit(p.exitcode)}", file=sys.stderr)
+        wait_first = True
+    except Shutdown as e:
+        status = 128 + e.signum
+        wait_first = e.signum == signal.SIGINT
+    finally:
+        stop_processes([p for _, p in procs], wait_first)
+    if any(role == "plant" for role, _ in procs) and (out_dir / "summary.json").exists():
+        from viz.plots import make_plots_or_warn  # noqa: PLC0415
+        make_plots_or_warn(out_dir)
     return status

@@ -82,18 +82,9 @@ def test_a_bad_hosts_file_exits_2_naming_the_file_and_the_field(tmp_path):
     assert code == 2 and "not valid TOML" in err
 
 
-def script_roles(script_text):
-    """(role, listen, connect list) of each role's line of a start.sh."""
-    out = []
-    for line in script_text.splitlines():
-        if " -m formation_mpc run " in line and "--role" in line:
-            words = line.split()
-            connect = []
-            if "--connect" in words:
-                rest = words[words.index("--connect") + 1:]
-                connect = rest[:next((i for i, w in enumerate(rest) if w.startswith("--")), len(rest))]
-            out.append((words[words.index("--role") + 1], words[words.index("--listen") + 1], connect))
-    return out
+def host_roles(folder):
+    """(role, listen, connect list) of each role a host's start.sh starts (its roles.json)."""
+    return [(r["role"], r["listen"], r["connect"]) for r in json.loads((folder / "roles.json").read_text())["roles"]]
 
 
 def test_hosts_plan_writes_each_hosts_credentials_and_a_full_mesh(tmp_path):
@@ -102,16 +93,18 @@ def test_hosts_plan_writes_each_hosts_credentials_and_a_full_mesh(tmp_path):
     assert code == 0, err
     assert sorted(p.name for p in plan.iterdir()) == ["a", "b", "c"]
     assert {f.name: f.stat().st_mode & 0o777 for f in (plan / "b").iterdir()} == {
-        "agent-0.json": 0o600, "agent-1.json": 0o600, "start.sh": 0o755}
+        "agent-0.json": 0o600, "agent-1.json": 0o600, "roles.json": 0o644, "start.sh": 0o755}
     assert json.loads((plan / "c" / "agent-2.json").read_text())["role"] == "agent:2"
     placed = {}
     for host in "abc":
         text = (plan / host / "start.sh").read_text()
         assert "paper_tuned --duration 4.0 --drop 0.1 --partition '0|1,2@1-2'" in text  # the scenario on every host
-        for role, listen, connect in script_roles(text):
+        assert text.count(" -m formation_mpc run ") == 1 and "--host-roles" in text  # one process forks its roles
+        for role, listen, connect in host_roles(plan / host):
             placed[role] = (host, listen, connect)
     assert placed["agent:2"][1] == "tls/10.0.0.3:9000" and placed["logger"][1] == "tls/10.0.0.1:7448"
-    assert "--expect-logger" in (plan / "a" / "start.sh").read_text()
+    assert json.loads((plan / "a" / "roles.json").read_text())["roles"][0] == {
+        "role": "plant", "listen": placed["plant"][1], "connect": [], "credentials": "plant.json", "expect_logger": True}
     listen = {role: ep for role, (_, ep, _) in placed.items()}
     pairs = [frozenset((a, b)) for a, (_, _, connect) in placed.items()
              for b in (r for r, ep in listen.items() if ep in connect)]
@@ -125,7 +118,7 @@ def test_hosts_plan_warns_of_a_logger_away_from_the_plant(tmp_path):
     code, err, plan = plan_hosts(tmp_path, away)
     assert code == 0, err
     assert "warning: the logger is on host 'b', the plant on 'a'" in err
-    assert "--role logger" in (plan / "b" / "start.sh").read_text()
+    assert "logger" in [role for role, _, _ in host_roles(plan / "b")]
 
 
 def test_hosts_plan_refuses_a_logger_without_recording(tmp_path):
@@ -155,6 +148,27 @@ def test_hosts_run_across_namespaces_equals_the_inprocess_run(tmp_path, labs):
     assert s["authenticated"] is True and s["agent_events"] == []
     assert s["messages"] == summary(tmp_path / "inprocess")["messages"]
     assert (run.out / "run.rrd").stat().st_size > 0  # the logger on host a recorded it
+
+
+@needs_namespaces
+def test_hosts_run_of_a_process_of_several_robots_equals_the_inprocess_run(tmp_path, labs):
+    """Robots 0 and 1 in one agent process on host b (--agents-per-process 2), robot 2 alone
+    on host c, under delay and loss: each host's roles forked from one process by its
+    start.sh, and the run is the in-process one, bit for bit."""
+    placement = {"a": ["plant"], "b": ["agents:0-1"], "c": ["agent:2"]}
+    args = ["--duration", "2", *SMALL, *EXACT, "--delay", "10", "--drop", "0.2", "--agents-per-process", "2"]
+    lab = labs(placement)
+    run = HostRun(lab, placement, tmp_path / "hosts", [*args, "--no-record"])
+    run.plan()
+    assert [r for r, _, _ in host_roles(tmp_path / "hosts" / "plan" / "b")] == ["agents:0-1"]
+    try:
+        run.start_all()
+        status = run.wait(120)
+    finally:
+        run.stop()
+    assert status == {"a": 0, "b": 0, "c": 0}, run.logs()
+    assert (run.out / "metrics.csv").read_text() == inprocess(tmp_path, "inprocess", *args)
+    assert run.summary()["messages"] == summary(tmp_path / "inprocess")["messages"]
 
 
 @needs_namespaces
