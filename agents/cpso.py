@@ -213,17 +213,21 @@ def _move(x, v, pbest, best, w, c1, c2, lo, hi, vmax, key):
 
 @njit(cache=True, fastmath=True)  # telemetry only: reassociation is harmless here
 def _spread(x):
-    """RMS distance of the particles from their mean position."""
+    """RMS distance of the particles from their mean position, in one pass: each
+    dimension's sum and sum of squares about its first particle (a shift that keeps a
+    converged swarm's tiny spread clear of cancellation)."""
     d, n = x.shape
     total = 0.0
     for i in range(d):
-        m = 0.0
+        x0 = x[i, 0]
+        s = 0.0
+        q = 0.0
         for p in range(n):
-            m += x[i, p]
-        m /= n
-        for p in range(n):
-            total += (x[i, p] - m) ** 2
-    return np.sqrt(total / n)
+            u = x[i, p] - x0
+            s += u
+            q += u * u
+        total += q - s * s / n
+    return np.sqrt(max(total, 0.0) / n)
 
 
 def update_bests(state: SwarmState, costs) -> None:

@@ -294,16 +294,17 @@ class CPSOTeam(Team):
                  a.best, a.pbest_cost, a.pose, links.pub_pose, links.pub_plan, links.pub_cost,
                  links.pub_stamp, links.pub_seq, links.sender, links.receiver, c["received"], c["bytes"],
                  c["bytes_received"])
-        if self.heard_outside[due].any() or rounds[0] == 0 or finals.any():
+        records = getattr(exchange, "records", True)
+        if self.heard_outside[due].any() or records and (rounds[0] == 0 or finals.any()):
             for t, r in enumerate(due.tolist()):
                 g, final = int(rounds[t]), bool(finals[t])
-                if not (g == 0 or final or self.heard_outside[r]):
+                if not (records and (g == 0 or final) or self.heard_outside[r]):
                     continue
                 best = Best(self.robots[r], tick, g, links.pub_pose[r].copy(), links.pub_plan[r].copy(),
                             float(links.pub_cost[r]), final, int(a.seq[r]))
                 if self.heard_outside[r]:
                     exchange.publish(best)
-                if g == 0 or final:
+                if records and (g == 0 or final):
                     exchange.record(best)
         if self.trace is not None and finals.any():
             none = np.zeros(len(self.robots), np.bool_)

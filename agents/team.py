@@ -47,7 +47,8 @@ class Exchange(Protocol):
 
     def record(self, best: Best) -> None:
         """A robot's warm start or final best of a tick, for whoever watches the run (the
-        in-process bus, which the recorder reads; the trace)."""
+        in-process bus, which the recorder reads). An exchange's `records` (default True)
+        says whether anyone does: if not, the team makes no message for it."""
 
 
 class Team:
@@ -149,9 +150,10 @@ def exchange_rounds(exchange: Exchange) -> Callable[[dict[int, Best]], dict]:
     """run_steps' exchange over an Exchange: publish every best of the round time, then take
     for each one answered."""
     def rounds(bests: dict[int, Best]) -> dict:
+        records = getattr(exchange, "records", True)
         for best in bests.values():
             exchange.publish(best)
-            if best.generation == 0 or best.final:
+            if records and (best.generation == 0 or best.final):
                 exchange.record(best)
         return {j: exchange.take(j, (best.tick, best.generation)) if answered(best) else None
                 for j, best in bests.items()}

@@ -5,6 +5,7 @@ nearest-slots graph (polygon formation).
   python -m bench.scale --robots 24 48 --graphs ring --runtimes distributed
   python -m bench.scale --robots 24 --topology graph mesh     graph links against today's full mesh
   python -m bench.scale --starts 10 --robots 48               ten starts of one size: how many succeed
+  python -m bench.scale --robots 96 --graphs ring --agents-per-process 1 half   a process per robot, then two
 
 Each distributed run is a process of its own (so its start-up counts the fork server's
 start and preload, as a user's `launch.py` does) and goes through the launcher's own
@@ -14,7 +15,8 @@ time p50 and p95, the real-time factor, peak RSS per role and in all, each role'
 share (USS, PSS: summary.json's own_share_mb), messages and bytes per tick, and the links
 per role: the topology's (runtime/topology.py) and the TCP connections seen between the
 run's processes. `--out DIR` also writes scale.csv and scale.png (step time and memory
-against N, both runtimes).
+against N, both runtimes). Each row also gives L, the machine's limit for the team's
+rollout (bench/limit.py, measured in this invocation on every core), and RTF / L.
 
 The sync exchange's timeouts are raised (a stall on two loaded cores must not turn into a
 missed particle or a fallback: results stay those of the in-process run); they bound waits,
@@ -38,11 +40,12 @@ SIZES = (3, 6, 12, 24, 48, 96)
 PATIENT = {"network.exchange_timeout": 30.0, "network.control_timeout": 60.0}
 
 
-def scenario(n: int, graph: str, duration: float, particles: int, generations: int):
+def scenario(n: int, graph: str, duration: float, particles: int, generations: int, per_process: int = 1):
     from broker_free_sim import scenario as scenario_mod  # noqa: PLC0415
     return scenario_mod.load(None, {"duration": duration, "robots.count": n, "graph.kind": graph,
                                     "formation.pattern": "polygon", "swarm.particles": particles,
-                                    "swarm.generations": generations, **PATIENT})
+                                    "swarm.generations": generations, "network.agents_per_process": per_process,
+                                    **PATIENT})
 
 
 def table(header, rows) -> str:
@@ -80,6 +83,7 @@ def distributed(sc, topology: str = "graph", record: bool = True) -> dict:
     """One launched run, its peers linked per `topology` (graph: runtime/topology.py's connects, as the
     launcher; mesh: its full_mesh, every role connects to every role before it, as the launcher did before)."""
     from runtime import topology as topology_mod  # noqa: PLC0415
+    from runtime.groups import groups_of  # noqa: PLC0415
     from runtime.launcher import Launch  # noqa: PLC0415
     from runtime.transport import configure_zenoh_runtime  # noqa: PLC0415
 
@@ -123,9 +127,10 @@ def distributed(sc, topology: str = "graph", record: bool = True) -> dict:
         if launch.logger_peak_mb is not None:
             rss["logger"] = launch.logger_peak_mb
         shares = {**s["own_share_mb"], **launch.shares}
-        agents = [v for k, v in rss.items() if k.startswith("agent:")]
-        agent_uss = [v["uss"] for k, v in shares.items() if k.startswith("agent:") and v]
-        linked = topology_mod.peers(sc.neighbours, record)
+        agents = [v for k, v in rss.items() if k.startswith("agent")]  # agent:<j> and agents:<a>-<b>
+        agent_uss = [v["uss"] for k, v in shares.items() if k.startswith("agent") and v]
+        groups = groups_of(sc)
+        linked = topology_mod.peers(sc.neighbours, record, groups)
         step = s["step_time_ms"]
         return {"startup_s": first_row["t"] - t0 - step["median"] / 1e3,
                 "tick0_wall": time.time() - (time.monotonic() - first_row["t"]) - step["median"] / 1e3,
@@ -139,11 +144,11 @@ def distributed(sc, topology: str = "graph", record: bool = True) -> dict:
                 "logger_rss_mb": rss.get("logger"), "logger_uss_mb": (shares.get("logger") or {}).get("uss"),
                 "fork_server_pss_mb": (shares.get("fork server") or {}).get("pss"),
                 "launcher_rss_mb": (shares.get("launcher") or {}).get("pss"),
-                "links_predicted": topology_mod.link_count(sc.neighbours, record) if topology == "graph"
+                "links_predicted": topology_mod.link_count(sc.neighbours, record, groups) if topology == "graph"
                 else len(linked) * (len(linked) - 1) // 2,
                 "links_seen": links.get("n"),
                 "links_plant": len(linked["plant"]) if topology == "graph" else len(linked) - 1,
-                "links_agent_max": max(len(v) for k, v in linked.items() if k.startswith("agent:"))
+                "links_agent_max": max(len(v) for k, v in linked.items() if k.startswith("agent"))
                 if topology == "graph" else len(linked) - 1,
                 "fallbacks": s.get("fallback_ticks", 0), "missed": s["messages"]["missed"], **per_tick(s)}
 
@@ -165,7 +170,8 @@ def apart(spec: dict) -> dict:
 
 def one(spec: dict) -> None:
     """--one: the run of `spec`, its figures as one JSON line."""
-    sc = scenario(spec["n"], spec["graph"], spec["duration"], spec["particles"], spec["generations"])
+    sc = scenario(spec["n"], spec["graph"], spec["duration"], spec["particles"], spec["generations"],
+                  spec.get("per_process", 1))
     r = inprocess(sc) if spec["runtime"] == "inprocess" else distributed(sc, spec["topology"], spec["record"])
     print(json.dumps(r))
 
@@ -175,7 +181,7 @@ def one(spec: dict) -> None:
 
 COLUMNS = [("runtime", "runtime"), ("graph", "graph"), ("robots", "N"), ("topology", "links by"),
            ("startup_s", "start-up s"), ("step_p50_ms", "step p50 ms"), ("step_p95_ms", "step p95 ms"),
-           ("rtf", "RTF"), ("rss_total_mb", "RSS all MB"), ("pss_total_mb", "PSS all MB"),
+           ("rtf", "RTF"), ("L", "L"), ("rtf_over_L", "RTF / L"), ("rss_total_mb", "RSS all MB"), ("pss_total_mb", "PSS all MB"),
            ("agent_rss_mb", "agent RSS MB"), ("agent_uss_mb", "agent USS MB"), ("plant_uss_mb", "plant USS MB"),
            ("logger_uss_mb", "logger USS MB"), ("messages_per_tick", "msgs/tick"), ("kb_per_tick", "kB/tick"),
            ("links_predicted", "links"), ("links_seen", "TCP links seen"), ("links_plant", "plant links"),
@@ -190,25 +196,46 @@ def cell(v) -> str:
     return str(v)
 
 
-def spec(a, n: int, graph: str, runtime: str = "distributed", topology: str = "graph") -> dict:
+def spec(a, n: int, graph: str, runtime: str = "distributed", topology: str = "graph", per_process: int = 1) -> dict:
     return {"runtime": runtime, "n": n, "graph": graph, "duration": a.duration, "particles": a.particles, "generations": a.generations,
-            "topology": topology, "record": not a.no_record}
+            "topology": topology, "record": not a.no_record, "per_process": per_process}
+
+
+def per_process_values(a, n: int) -> list[int]:
+    """The --agents-per-process values for a team of n: 'half' is two processes of n / 2."""
+    return sorted({max(1, (n + 1) // 2) if k == "half" else min(int(k), n) for k in a.agents_per_process})
+
+
+def limit(n: int, a) -> float:
+    """L for a team of n (bench/limit.py on every core: the same rollout at the machine's limit)."""
+    import numba  # noqa: PLC0415
+
+    from bench import limit as limit_mod  # noqa: PLC0415
+    ns = limit_mod.measure(max(n, 2), a.generations, a.particles, 10, False, numba.config.NUMBA_NUM_THREADS)
+    return limit_mod.limit_rtf(ns, n, a.generations, a.particles, 10)
 
 
 def sweep(a) -> list[dict]:
     rows = []
+    limits = {n: limit(n, a) for n in a.robots}
     for graph in a.graphs:
         for n in a.robots:
             for runtime in a.runtimes:
                 for topology in (a.topology if runtime == "distributed" else ["-"]):
-                    t0 = time.monotonic()
-                    r = apart(spec(a, n, graph, runtime, topology))
-                    row = {"runtime": runtime, "graph": graph, "robots": n, "topology": topology, **r}
-                    rows.append(row)
-                    print(f"  {runtime} {graph} N={n} {topology}: "
-                          + (r["failed"] if "failed" in r else
-                             f"start-up {cell(r['startup_s'])} s, step {r['step_p50_ms']:.1f} ms, "
-                             f"RTF {r['rtf']:.3g}") + f" ({time.monotonic() - t0:.0f} s)", flush=True)
+                    for k in (per_process_values(a, n) if runtime == "distributed" else [n]):
+                        t0 = time.monotonic()
+                        r = apart(spec(a, n, graph, runtime, topology, k))
+                        label = runtime if runtime == "inprocess" else f"distributed K={k}"
+                        row = {"runtime": label, "graph": graph, "robots": n, "topology": topology, "L": limits[n],
+                               **r}
+                        if "rtf" in r:
+                            row["rtf_over_L"] = r["rtf"] / limits[n]
+                        rows.append(row)
+                        print(f"  {label} {graph} N={n} {topology}: "
+                              + (r["failed"] if "failed" in r else
+                                 f"start-up {cell(r['startup_s'])} s, step {r['step_p50_ms']:.1f} ms, "
+                                 f"RTF {r['rtf']:.3g} ({r['rtf'] / limits[n]:.2f} L)")
+                              + f" ({time.monotonic() - t0:.0f} s)", flush=True)
     return rows
 
 
@@ -255,6 +282,9 @@ def main(argv=None) -> int:
     p.add_argument("--graphs", nargs="+", default=["ring", "nearest"], choices=["ring", "nearest", "complete"],
                    help="neighbour graphs (default ring nearest; nearest: 4 nearest slots, both ways)")
     p.add_argument("--runtimes", nargs="+", default=["inprocess", "distributed"], choices=["inprocess", "distributed"])
+    p.add_argument("--agents-per-process", nargs="+", default=["1"], metavar="K",
+                   help="distributed runs with K robots' agents per process, each value in turn; 'half': two "
+                        "processes of N / 2 (default 1)")
     p.add_argument("--topology", nargs="+", default=["graph"], choices=["graph", "mesh"],
                    help="distributed links: graph (the launcher's) and/or mesh (every pair, as before)")
     p.add_argument("--duration", type=float, default=3.0, help="simulated seconds per run (default 3)")
@@ -271,6 +301,8 @@ def main(argv=None) -> int:
         return 0
     if any(n < 1 for n in a.robots) or a.duration <= 0 or a.particles < 1 or a.generations < 1 or a.starts < 0:
         p.error("--robots, --particles and --generations must be >= 1, --duration > 0, --starts >= 0")
+    if any(k != "half" and not (k.isdigit() and int(k) >= 1) for k in a.agents_per_process):
+        p.error(f"--agents-per-process: expected integers >= 1 or 'half', got {' '.join(a.agents_per_process)}")
     if a.starts:
         starts(a)
         return 0

@@ -47,9 +47,15 @@ class LocalBus:
 
     def publish(self, message) -> None:
         """Hand `message` to every subscriber of its key (message.key())."""
-        key = message.key()
+        for cb in self._subscribers(message.key()):
+            cb(message)
+
+    def heard(self, key: str) -> bool:
+        """Whether anyone subscribes to `key` (a publisher may skip making a message no one reads)."""
+        return bool(self._subscribers(key))
+
+    def _subscribers(self, key: str) -> list[Callable]:
         if key not in self._resolved:
             self._by_key[key] = [cb for p, cb in self._subs if key_matches(p, key)]
             self._resolved.add(key)
-        for cb in self._by_key[key]:
-            cb(message)
+        return self._by_key[key]

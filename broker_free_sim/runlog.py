@@ -189,7 +189,8 @@ class TelemetryLog:
         self.iterations: list[int] = []  # per agent and tick
         self.sent = 0
         self.rejected = 0
-        self.links: dict[str, dict[str, int]] = {}
+        self.link_counts: dict[tuple, np.ndarray] = {}  # (robot, its senders) -> counts (LINK_COUNTS, senders)
+        self.max_age: dict[tuple, np.ndarray] = {}  # the same -> the oldest plan it used of each sender, ticks
         self.sent_by: dict[int, int] = {}  # robot -> best messages it published
         self.ticks_seen: dict[int, int] = {}  # robot -> last tick reported
         self.peak_rss_mb: dict[int, float] = {}  # robot -> its agent process's peak memory (distributed)
@@ -207,22 +208,40 @@ class TelemetryLog:
             self.peak_rss_mb[tel.robot] = max(tel.peak_rss_mb, self.peak_rss_mb.get(tel.robot, 0.0))
         if not math.isnan(tel.pss_mb):
             self.own_share_mb[tel.robot] = {"uss": round(tel.uss_mb, 1), "pss": round(tel.pss_mb, 1)}
-        for k, sender in enumerate(tel.neighbours.tolist()):
-            link = self.links.setdefault(f"{sender}->{tel.robot}", dict.fromkeys(LINK_COUNTS + ("max_age",), 0))
-            for name in LINK_COUNTS:
-                link[name] += int(getattr(tel, name)[k])
-            link["max_age"] = max(link["max_age"], int(tel.age[k]))  # ticks, of the plan used
+        key = (tel.robot, tuple(tel.neighbours.tolist()))  # its senders, in the order its counts come
+        counts = np.array([getattr(tel, name) for name in LINK_COUNTS], np.int64).reshape(len(LINK_COUNTS), -1)
+        held = self.link_counts.get(key)
+        if held is None:
+            self.link_counts[key] = counts
+            self.max_age[key] = np.maximum(np.asarray(tel.age, np.int64), 0)
+        else:
+            held += counts
+            np.maximum(self.max_age[key], tel.age, out=self.max_age[key])  # ticks, of the plan used
+
+    @property
+    def links(self) -> dict[str, dict[str, int]]:
+        """Per link 'sender->receiver': its counts (LINK_COUNTS) and max_age."""
+        out: dict[str, dict[str, int]] = {}
+        for (robot, senders), counts in self.link_counts.items():
+            ages = self.max_age[(robot, senders)]
+            for k, sender in enumerate(senders):
+                link = out.setdefault(f"{sender}->{robot}", dict.fromkeys(LINK_COUNTS + ("max_age",), 0))
+                for n, name in enumerate(LINK_COUNTS):
+                    link[name] += int(counts[n, k])
+                link["max_age"] = max(link["max_age"], int(ages[k]))
+        return out
 
     def messages(self, duration_s: float, extra_rejected: int = 0) -> dict:
         """summary.json's `messages`: totals, and per link its counts and its mean offered
         load `kbit_s` (bytes x 8 / 1000 / the run's simulated seconds)."""
+        links = self.links
         total = {"sent": self.sent}
         for name in LINK_COUNTS:
-            total[name] = sum(link[name] for link in self.links.values())
+            total[name] = sum(link[name] for link in links.values())
         total["rejected"] = self.rejected + extra_rejected
         links = {name: {"sent": self.sent_by.get(int(name.split("->")[0]), 0), **c,
                         "kbit_s": 8e-3 * c["bytes"] / duration_s if duration_s > 0 else None}
-                 for name, c in sorted(self.links.items())}
+                 for name, c in sorted(links.items())}
         return {**total, "links": links}
 
     def generations(self) -> dict | None:

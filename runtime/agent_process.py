@@ -257,6 +257,8 @@ class AgentProcess:
     def record(self, best: Best) -> None:
         """Nothing: the logger does not record bests, and the trace is the team's."""
 
+    records = False  # so the team makes no message to record
+
     # -- the robots' lives ----------------------------------------------------------------
     def next_states(self, after_tick: int) -> dict[int, State] | None:
         """Wait for the states of a tick after `after_tick` of every robot here; None once

@@ -63,6 +63,11 @@ class InProcessExchange:
     def record(self, best) -> None:
         self.run.bus.publish(best)
 
+    @property
+    def records(self) -> bool:
+        """Whether anyone on the bus reads the bests `record` publishes (the recorder, a test)."""
+        return self.run.bus.heard("best/0")
+
 
 class InProcessRun:
     def __init__(self, scenario: Scenario, bus: LocalBus | None = None, stream_to: Path | None = None,

@@ -4,6 +4,7 @@ from a folder that is not the clone's (the scenarios ship inside the package).""
 
 from __future__ import annotations
 
+import json
 import shutil
 import subprocess
 import sys
@@ -93,8 +94,11 @@ def test_plan_hosts_writes_a_start_script_that_calls_the_installed_module(tmp_pa
     assert main.main(["plan-hosts", "hosts.toml", "paper_tuned", "--run-id", "demo", "--out", "plan",
                       "--no-record", "--duration", "3"]) == 0
     script = (tmp_path / "plan" / "a" / "start.sh").read_text()
-    roles = [line for line in script.splitlines() if "--role" in line]
-    assert len(roles) == 4 and all('"$PYTHON" -m formation_mpc run paper_tuned --duration 3.0' in r for r in roles)
+    runs = [line for line in script.splitlines() if "-m formation_mpc run" in line]
+    assert len(runs) == 1 and runs[0].startswith('exec "$PYTHON" -m formation_mpc run paper_tuned --duration 3.0')
+    assert "--host-roles" in runs[0]  # one process forks the host's four roles
+    roles = json.loads((tmp_path / "plan" / "a" / "roles.json").read_text())["roles"]
+    assert [r["role"] for r in roles] == ["plant", "agent:0", "agent:1", "agent:2"]
 
 
 SCRIPT = shutil.which("formation-mpc", path=str(Path(sys.executable).parent)) or shutil.which("formation-mpc")
