@@ -106,6 +106,9 @@ class StepArrays:
         self.nb_plans = np.empty((e, d))
         self.nb_shifts = np.empty(e, np.int64)  # plan ages in prediction steps, -1: none usable
         self.nb_stamp = np.empty((e, 2), np.int64)  # (tick, round) of the plan held, (-1, -1): none
+        # the plan held rolled out from its pose (N, 3), unshifted, and whether it is (False: to do, once)
+        self.nb_rollout = np.zeros((e, mpc.horizon, 3))
+        self.nb_fresh = np.zeros(e, np.bool_)
         self.seq = np.zeros(m, np.int64)  # each robot's last message's sequence number
         self.sent = np.zeros(m, np.int64)  # the bests each robot published this tick
         self.compute_s = np.zeros(m)  # each robot's compute time this tick (its share of a team's calls)
@@ -123,6 +126,7 @@ class StepArrays:
         self.nb_plans[s] = 0.0
         self.nb_shifts[s] = 0
         self.nb_stamp[s] = -1
+        self.nb_fresh[s] = False
         self.seq[r] = 0
         self.sent[r] = 0
         self.compute_s[r] = 0.0
@@ -160,7 +164,7 @@ class DistributedController:
         self.nb_index = {i: k for k, i in enumerate(self.neighbours)}
         s = arrays.slots(index)  # the neighbours' plans held: views of the team's table
         self.nb_offsets, self.nb_poses, self.nb_plans = arrays.nb_offsets[s], arrays.nb_poses[s], arrays.nb_plans[s]
-        self.nb_shifts, self.nb_stamp = arrays.nb_shifts[s], arrays.nb_stamp[s]
+        self.nb_shifts, self.nb_stamp, self.nb_fresh = arrays.nb_shifts[s], arrays.nb_stamp[s], arrays.nb_fresh[s]
         self.shift_of_age = shift_table(sc.dt / mpc.prediction_dt, mpc.horizon)
         self.rounds = Timing(sc).rounds[robot]  # the rounds that fit the compute budget
         self.tick = 0
@@ -220,6 +224,7 @@ class DistributedController:
                 stamp[k] = m.tick, m.generation
                 self.nb_poses[k] = m.pose
                 self.nb_plans[k] = m.plan
+                self.nb_fresh[k] = False  # its rollout (a team's kernel keeps one) is to be done again
                 self.nb_shifts[k] = 0 if m.tick == self.tick else self.shift_of_age(self.tick - m.tick)
 
     def neighbour_ages(self) -> np.ndarray:

@@ -267,6 +267,34 @@ def neighbour_states_into(poses, plans, shifts, dt, out, buf):
                 out[i, k, c] = buf[src, c, 0]
 
 
+@njit(cache=True, inline="always")
+def plan_rollout_into(pose, plan, dt, out, buf):
+    """One plan's predicted states (N, 3) into out, rolled out in buf (N, 3, 1): what
+    neighbour_states does for each neighbour, for a held plan rolled out once."""
+    rollout_swarm_into(pose, plan.reshape(plan.shape[0], 1), dt, buf)
+    for k in range(out.shape[0]):
+        for c in range(3):
+            out[k, c] = buf[k, c, 0]
+
+
+@njit(cache=True, inline="always")
+def held_states_into(poses, plans, shifts, rollouts, fresh, dt, out, buf):
+    """neighbour_states into out (n, N, 3) from each plan's rollout kept in rollouts (n, N, 3),
+    rolled out again only where `fresh` says it is not (the same bits either way)."""
+    n_states = out.shape[1]
+    for i in range(plans.shape[0]):
+        if shifts[i] < 0:
+            out[i] = 0.0
+            continue
+        if not fresh[i]:
+            plan_rollout_into(poses[i], plans[i], dt, rollouts[i], buf)
+            fresh[i] = True
+        for k in range(n_states):
+            src = min(k + shifts[i], n_states - 1)
+            for c in range(3):
+                out[i, k, c] = rollouts[i, src, c]
+
+
 @njit(cache=True, inline="always")  # inlined into team_generation
 def cost_context(pose, ref, nb_poses, nb_plans, nb_shifts, nb_offsets, sensed, sensed_nb, keep_clear_weights, passing,
                  dt, P, Q):
@@ -340,21 +368,27 @@ class TeamInputs(NamedTuple):
     nb_states: np.ndarray  # (E, N, 3) its neighbours' predicted states,
     work: np.ndarray  # (R, 2N + 1, 3) its coupling terms A, B and their errors, and
     rollout: np.ndarray  # (R, N, 3, 1) a neighbour's plan rolled out: a generation's work space
+    nb_rollout: np.ndarray  # (E, N, 3) each held plan rolled out once (StepArrays), and
+    nb_fresh: np.ndarray  # (E,) whether it is
+    roll: np.ndarray  # (R,) whether a robot's generation rolls its new global best out (for its publication)
+    best_rollout: np.ndarray  # (R, N, 3) out: where
 
 
 @njit(cache=True, nogil=True)
 def robot_generation(r, g, w, do_move, seed, tick, robots, best, x, v, pbest, pbest_cost, pose, ref, offset, nb_ptr,
                      nb_poses, nb_plans, nb_shifts, nb_offsets, sensed_ptr, sensed, sensed_nb, obstacles,
                      keep_clear_weights, passing, dt, P, Q, c1, c2, lo, hi, vmax, costs, spreads, scratch, nb_states,
-                     work, rollout):
+                     work, rollout, nb_rollout, nb_fresh, roll, best_rollout):
     """Generation g of robot r (the team's index): evaluate its swarm against the
-    neighbours' bests it holds, update its bests and, if do_move, move it."""
+    neighbours' bests it holds, update its bests and, if do_move, move it; if roll[r], roll
+    its global best out (the states its neighbours in the team will predict of it)."""
     a, b = nb_ptr[r], nb_ptr[r + 1]
     s, e = sensed_ptr[r], sensed_ptr[r + 1]
     n = ref.shape[1]
     space, terms = scratch[r], work[r]
     states = nb_states[a:b]
-    neighbour_states_into(nb_poses[a:b], nb_plans[a:b], nb_shifts[a:b], dt, states, rollout[r])
+    held_states_into(nb_poses[a:b], nb_plans[a:b], nb_shifts[a:b], nb_rollout[a:b], nb_fresh[a:b], dt, states,
+                     rollout[r])
     coupling_terms, avoided = cost_context_of(states, pose[r], ref[r], nb_shifts[a:b], nb_offsets[a:b], sensed[s:e],
                                               sensed_nb[s:e], keep_clear_weights, passing, P, Q, terms[0],
                                               terms[1:n + 1], terms[n + 1:])
@@ -365,6 +399,12 @@ def robot_generation(r, g, w, do_move, seed, tick, robots, best, x, v, pbest, pb
     spreads[r, g - 1] = _spread(xr)
     best[r] = _update_bests(xr, pbest[r], pbest_cost[r], evaluated, best[r])
     costs[r, g - 1] = pbest_cost[r, best[r]]
+    if roll[r]:
+        column = best[r]
+        rollout_swarm_into(pose[r], pbest[r][:, column:column + 1], dt, rollout[r])
+        for k in range(n):
+            for c in range(3):
+                best_rollout[r, k, c] = rollout[r, k, c, 0]
     if do_move:
         _move(xr, v[r], pbest[r], best[r], w, c1, c2, lo, hi, vmax,
               stream_key(seed, np.uint64(SWARM_MOVE), np.uint64(robots[r]), np.uint64(tick), np.uint64(g)))

@@ -38,6 +38,8 @@ class CPSOArrays(StepArrays):
         self.nb_states = np.zeros((len(self.senders), sc.mpc.horizon, 3))  # its neighbours' predicted states,
         self.work = np.zeros((m, 2 * sc.mpc.horizon + 1, 3))  # its coupling terms A and B and their errors
         self.rollout = np.zeros((m, sc.mpc.horizon, 3, 1))  # and one neighbour's plan rolled out
+        self.roll = np.zeros(m, np.bool_)  # a team's: which robots' generation rolls out its global best,
+        self.best_rollout = np.zeros((m, sc.mpc.horizon, 3))  # and where
         self.sensed_ptr = np.zeros(m + 1, np.int64)
         self.sensed = np.zeros((0, sc.mpc.horizon, 2))
         self.sensed_nb = np.zeros(0, np.int64)
@@ -67,7 +69,8 @@ class CPSOArrays(StepArrays):
             obstacles=c.obstacles, keep_clear_weights=c.keep_clear_weights, passing=c.passing,
             dt=self.scenario.mpc.prediction_dt, P=c.P, Q=c.Q, c1=sw.c1, c2=sw.c2, lo=b.lo, hi=b.hi, vmax=b.vmax,
             costs=self.costs, spreads=self.spreads, scratch=self.scratch, nb_states=self.nb_states, work=self.work,
-            rollout=self.rollout)
+            rollout=self.rollout, nb_rollout=self.nb_rollout, nb_fresh=self.nb_fresh, roll=self.roll,
+            best_rollout=self.best_rollout)
 
     def seed_swarms(self, which: np.ndarray, tick: int) -> None:
         """The tick's first swarm of each robot in `which`, in one call (agents/cpso.py

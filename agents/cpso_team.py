@@ -36,6 +36,7 @@ import numpy as np
 from numba import njit
 
 from agents import cpso
+from agents.cpso import plan_rollout_into
 from agents.team import Team
 from broker_free_sim.codec import best_size_base, uint_size
 from broker_free_sim.messages import LINK_COUNTS, Best
@@ -45,12 +46,14 @@ NONE = -1  # no stamp, no sequence number: nothing newer handed over
 
 @njit(cache=True)
 def _publish(publishing, tick, rounds, robots, active, seq, sent, size_base, from_swarms, pbest, best, pbest_cost,
-             pose, pub_pose, pub_plan, pub_cost, pub_stamp, pub_seq, slot_sender, slot_receiver, received, sent_bytes,
-             received_bytes):
+             pose, pub_pose, pub_plan, pub_cost, pub_stamp, pub_seq, pub_rollout, roll_out, best_rollout, dt, buf,
+             slot_sender, slot_receiver, received, sent_bytes, received_bytes):
     """The robots in `publishing` (a mask by team index) publish their round rounds[r] of
     `tick`: the swarm's global best (from_swarms; round 0's warm start is in place
-    already), numbered; every live receiver of an in-memory link is offered it, counted as
-    the inbox counts a delivered best (bytes as codec.wire_size)."""
+    already), numbered and, if roll_out (someone in the team hears it), with its rollout
+    for all its receivers (the generation's, best_rollout; round 0's rolled out here);
+    every live receiver of an in-memory link is offered it, counted as the inbox counts a
+    delivered best (bytes as codec.wire_size)."""
     for r in range(publishing.shape[0]):
         if not publishing[r]:
             continue
@@ -64,6 +67,11 @@ def _publish(publishing, tick, rounds, robots, active, seq, sent, size_base, fro
         sent[r] += 1
         pub_stamp[r, 0], pub_stamp[r, 1] = tick, rounds[r]
         pub_seq[r] = seq[r]
+        if roll_out:
+            if from_swarms:
+                pub_rollout[r] = best_rollout[r]
+            else:
+                plan_rollout_into(pub_pose[r], pub_plan[r], dt, pub_rollout[r], buf)
     for e in range(slot_sender.shape[0]):
         s = slot_sender[e]
         if s >= 0 and publishing[s] and active[slot_receiver[e]]:
@@ -74,8 +82,8 @@ def _publish(publishing, tick, rounds, robots, active, seq, sent, size_base, fro
 
 
 @njit(cache=True)
-def _take(taking, tick, since, slot_sender, slot_receiver, taken, pub_pose, pub_plan, pub_stamp, pub_seq, nb_poses,
-          nb_plans, nb_shifts, nb_stamp, shift_of_age, missed, handed):
+def _take(taking, tick, since, slot_sender, slot_receiver, taken, pub_pose, pub_plan, pub_stamp, pub_seq, pub_rollout,
+          nb_poses, nb_plans, nb_shifts, nb_stamp, nb_rollout, nb_fresh, shift_of_age, missed, handed):
     """The takes on the in-memory links of the receivers in `taking` (a mask) at their round
     of `tick`: a slot whose sender's newest publication (every schedule takes a round once
     its neighbours published theirs of that time, and none before) is newer than what the
@@ -92,6 +100,8 @@ def _take(taking, tick, since, slot_sender, slot_receiver, taken, pub_pose, pub_
             nb_stamp[e, 0], nb_stamp[e, 1] = st, sr
             nb_poses[e] = pub_pose[s]
             nb_plans[e] = pub_plan[s]
+            nb_rollout[e] = pub_rollout[s]  # rolled out once, by its publication
+            nb_fresh[e] = True
             age = tick - st
             nb_shifts[e] = shift_of_age[age] if age < shift_of_age.shape[0] else -1
             handed[e, 0], handed[e, 1], handed[e, 2] = st, sr, pub_seq[s]
@@ -118,6 +128,8 @@ class DirectLinks:
         self.pub_pose, self.pub_plan, self.pub_cost = np.zeros((m, 3)), np.zeros((m, d)), np.zeros(m)
         self.pub_stamp = np.full((m, 2), NONE, np.int64)
         self.pub_seq = np.zeros(m, np.int64)
+        self.pub_rollout = np.zeros((m, arrays.nb_rollout.shape[1], 3))  # each newest publication rolled out
+        self.buf = np.zeros((arrays.nb_rollout.shape[1], 3, 1))
 
     def restart(self, r: int, slots: slice, tick: int) -> None:
         """Robot r is a new agent from `tick` on: it heard nothing before."""
@@ -205,14 +217,41 @@ class CPSOTeam(Team):
             a.compute_s[r] += time.perf_counter() - t0
         return controls
 
-    def _generation(self, which: np.ndarray, generations: np.ndarray, inputs) -> None:
+    def _generation(self, which: np.ndarray, generations: np.ndarray, inputs, publishes: bool = False) -> None:
         """One compiled call: generation generations[t] of robot which[t], moving those for
-        which it is not their last. Each robot is charged its share of the call's time."""
+        which it is not their last; publishes: each publishes after it (then, with in-memory
+        links, the call rolls its new global best out for its receivers). Each robot is
+        charged its share of the call's time."""
         t0 = time.perf_counter()
         n = len(which)
+        self.arrays.roll[which] = publishes and self.any_direct
         kernel = cpso.team_generation if n > 1 and numba.get_num_threads() > 1 else cpso.robot_generations
         kernel(which, generations, self.arrays.inertia[generations - 1], generations < self.last_of[which], *inputs)
         self.arrays.compute_s[which] += (time.perf_counter() - t0) / n
+
+    def _generations(self, live: np.ndarray, first: int, last_run: int, last: int, inputs, roll_last: bool,
+                     stop) -> tuple[int, bool]:
+        """Generations first..last_run of every robot in `live` (one pace), a call each, the
+        calls' arguments filled in place; the one before an exchange (last_run) rolls the
+        new global bests out when roll_last. Returns the last generation run and whether an
+        anytime stop (stop(), asked after each but the step's last) ended them there."""
+        a, n = self.arrays, len(live)
+        gens, w, move = np.empty(n, np.int64), np.empty(n), np.empty(n, np.bool_)
+        kernel = cpso.team_generation if n > 1 and numba.get_num_threads() > 1 else cpso.robot_generations
+        roll_any = self.any_direct and (roll_last or stop is not None)
+        t0 = time.perf_counter()
+        gg, stopped = first - 1, False
+        for gg in range(first, last_run + 1):
+            gens.fill(gg)
+            w.fill(a.inertia[gg - 1])
+            move.fill(gg < last)
+            a.roll.fill(roll_any and (gg == last_run or stop is not None))
+            kernel(live, gens, w, move, *inputs)
+            if gg < last and stop is not None and stop():
+                stopped = True
+                break
+        a.compute_s[live] += (time.perf_counter() - t0) / n
+        return gg, stopped
 
     # -- the schedules ------------------------------------------------------------------
     def _lockstep_rounds(self, tick: int, live, last: int, inputs, exchange, stop) -> dict[int, int]:
@@ -229,17 +268,15 @@ class CPSOTeam(Team):
         while True:
             nxt = min((g // every + 1) * every, last)
             stopped = False
-            for gg in range(g + 1, nxt + 1):
-                if early and gg == nxt:
-                    for part in (first, rest):
-                        self._generation(part, np.full(len(part), gg, np.int64), inputs)
-                        self._publish(tick, part, np.full(len(part), gg, np.int64), np.full(len(part), gg == last),
-                                      exchange)
-                    continue
-                self._generation(live, np.full(n, gg, np.int64), inputs)
-                if gg < last and stop is not None and stop():
-                    nxt, stopped = gg, True
-                    break
+            if early:  # the robots others hear first at the exchange's generation, published, then the rest
+                if nxt > g + 1:
+                    self._generations(live, g + 1, nxt - 1, last, inputs, False, None)
+                for part in (first, rest):
+                    self._generation(part, np.full(len(part), nxt, np.int64), inputs, publishes=True)
+                    self._publish(tick, part, np.full(len(part), nxt, np.int64), np.full(len(part), nxt == last),
+                                  exchange)
+            else:
+                nxt, stopped = self._generations(live, g + 1, nxt, last, inputs, True, stop)
             g = nxt
             final = g == last or stopped
             rounds = np.full(n, g, np.int64)
@@ -264,7 +301,7 @@ class CPSOTeam(Team):
             for g in range(min(done[r] for r in due) + 1, max(nxt[r] for r in due) + 1):
                 which = np.array([r for r in due if done[r] < g <= nxt[r]], np.int64)
                 if len(which):
-                    self._generation(which, np.full(len(which), g, np.int64), inputs)
+                    self._generation(which, np.full(len(which), g, np.int64), inputs, publishes=True)
             rounds = np.array([nxt[r] for r in due], np.int64)
             last = rounds == self.last_of[due]
             self._publish(tick, due, rounds, last, exchange)
@@ -291,25 +328,34 @@ class CPSOTeam(Team):
         mask[due] = True
         round_of[due] = rounds
         _publish(mask, tick, round_of, a.robots, self.active, a.seq, a.sent, self.size_base, from_swarms, a.pbest,
-                 a.best, a.pbest_cost, a.pose, links.pub_pose, links.pub_plan, links.pub_cost,
-                 links.pub_stamp, links.pub_seq, links.sender, links.receiver, c["received"], c["bytes"],
-                 c["bytes_received"])
+                 a.best, a.pbest_cost, a.pose, links.pub_pose, links.pub_plan, links.pub_cost, links.pub_stamp,
+                 links.pub_seq, links.pub_rollout, self.any_direct, a.best_rollout, self.scenario.mpc.prediction_dt,
+                 links.buf,
+                 links.sender, links.receiver, c["received"], c["bytes"], c["bytes_received"])
         records = getattr(exchange, "records", True)
         if self.heard_outside[due].any() or records and (rounds[0] == 0 or finals.any()):
-            for t, r in enumerate(due.tolist()):
-                g, final = int(rounds[t]), bool(finals[t])
-                if not (records and (g == 0 or final) or self.heard_outside[r]):
-                    continue
-                best = Best(self.robots[r], tick, g, links.pub_pose[r].copy(), links.pub_plan[r].copy(),
-                            float(links.pub_cost[r]), final, int(a.seq[r]))
-                if self.heard_outside[r]:
-                    exchange.publish(best)
-                if records and (g == 0 or final):
-                    exchange.record(best)
+            self._record(tick, due, rounds, finals, exchange, records)
         if self.trace is not None and finals.any():
             none = np.zeros(len(self.robots), np.bool_)
             self.trace.rounds(due[finals], rounds[finals], finals[finals], *self._newest(due[finals]), links.handed,
                               none)
+
+    def _record(self, tick: int, due: np.ndarray, rounds: np.ndarray, finals: np.ndarray, exchange,
+                records: bool = True) -> None:
+        """The publications just made of the robots `due` as messages: to the exchange where
+        someone outside the team hears a robot, to the runtime's record (if `records`) where
+        it is a warm start or a final best."""
+        a, links = self.arrays, self.links
+        for t, r in enumerate(due.tolist()):
+            g, final = int(rounds[t]), bool(finals[t])
+            if not (records and (g == 0 or final) or self.heard_outside[r]):
+                continue
+            best = Best(self.robots[r], tick, g, links.pub_pose[r].copy(), links.pub_plan[r].copy(),
+                        float(links.pub_cost[r]), final, int(a.seq[r]))
+            if self.heard_outside[r]:
+                exchange.publish(best)
+            if records and (g == 0 or final):
+                exchange.record(best)
 
     def _take(self, tick: int, which: np.ndarray, rounds: np.ndarray, exchange) -> None:
         """Robot which[t] takes its neighbours' bests at its round rounds[t]: from the
@@ -323,8 +369,8 @@ class CPSOTeam(Team):
         round_of[which] = rounds
         if self.any_direct:
             _take(mask, tick, links.since, links.sender, links.receiver, links.taken, links.pub_pose, links.pub_plan,
-                  links.pub_stamp, links.pub_seq, a.nb_poses, a.nb_plans, a.nb_shifts, a.nb_stamp, self.shift_of_age,
-                  links.counts["missed"], links.handed)
+                  links.pub_stamp, links.pub_seq, links.pub_rollout, a.nb_poses, a.nb_plans, a.nb_shifts, a.nb_stamp,
+                  a.nb_rollout, a.nb_fresh, self.shift_of_age, links.counts["missed"], links.handed)
         handed = links.handed
         for r in which[self.hears_outside[which]].tolist():
             ctrl = self.controllers[r]

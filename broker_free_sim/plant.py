@@ -41,6 +41,8 @@ class Plant:
         self.horizon_times = np.arange(mpc.horizon) * mpc.prediction_dt
         self.weights = (np.asarray(mpc.P, float), np.asarray(mpc.Q, float))
         self.links = [(i, j) for j, nb in enumerate(scenario.neighbours) for i in nb]  # i -> j, TickRecord's order
+        self.link_sender = np.array([i for i, _ in self.links], np.int64)
+        self.link_slot = [k for nb in scenario.neighbours for k in range(len(nb))]  # i's place among j's neighbours
         d = scenario.plant
         self.actuators = Actuators(d, m, scenario.seed)
         self.process_noise = Noise(d.process_noise, scenario.seed, PROCESS, m)
@@ -145,9 +147,9 @@ class Plant:
         costs, states = costs_of_followed_plans(poses, plans, ref, sc.offsets, sc.neighbours, *self.weights,
                                                 mpc.prediction_dt, sc.safety, tracks, owner)
         errors = np.full(len(self.links), np.nan)
-        for n, (i, j) in enumerate(self.links):
-            c = fresh.get(j)
-            if c is not None:
-                predicted = c.predictions[sc.neighbours[j].index(i)]
-                errors[n] = np.hypot(*(predicted - states[i, :, :2]).T).mean()  # NaN if j no longer predicts i
+        known = [n for n, (_, j) in enumerate(self.links) if j in fresh]
+        if known:  # each link's mean distance between what j predicted of i and i's own plan (NaN: no prediction)
+            predicted = np.array([fresh[self.links[n][1]].predictions[self.link_slot[n]] for n in known])
+            own = states[self.link_sender[known], :, :2]
+            errors[known] = np.hypot(predicted[..., 0] - own[..., 0], predicted[..., 1] - own[..., 1]).mean(axis=1)
         return float(costs.sum()), errors

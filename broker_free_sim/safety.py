@@ -195,6 +195,9 @@ def sensed_states(poses: np.ndarray, speeds, safety: Safety, distances=None) -> 
     """Per robot, what it senses: the ids of the robots within sense_radius and their
     (x, y, theta, v) (n, 4), v their speed over the last tick (the State's fields)."""
     poses = np.asarray(poses, float)
+    if safety.sense_radius <= 0:  # no robot senses another: one empty answer for all (none is written to)
+        none = (np.zeros(0, np.int64), np.zeros((0, 4)))
+        return [none] * len(poses)
     v = np.zeros(len(poses)) if speeds is None else np.asarray(speeds, float)
     return [(ids, np.column_stack([poses[ids], v[ids]]).reshape(-1, 4))
             for ids in sensed(poses, safety.sense_radius, distances)]

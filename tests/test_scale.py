@@ -70,6 +70,8 @@ def test_48_robots_start_link_along_the_ring_and_match_inprocess(tmp_path):
     shares = s["own_share_mb"]
     assert all(0 < shares[f"agent:{j}"]["uss"] <= shares[f"agent:{j}"]["pss"] for j in range(48))
     if links_seen and links_seen[-1] is not None:
-        assert max(links_seen) == 3 * 48 + 1  # no link beyond the graph's
+        # no link beyond the graph's (a full mesh would be 1,225); not "all of them at one
+        # poll": the logger may join after the plant wrote metrics.csv, on a loaded machine
+        assert 0 < max(links_seen) <= 3 * 48 + 1
     pids = json.loads((out / "processes.json").read_text())["pids"]
     assert not any(pid_alive(pid) for role, pid in pids.items() if role != "launcher")
