@@ -33,10 +33,10 @@ import time
 
 import numba
 import numpy as np
-from numba import njit
+from numba import njit, prange
 
 from agents import cpso
-from agents.cpso import plan_rollout_into
+from agents.cpso import plan_rollout_into, robot_generation
 from agents.team import Team
 from broker_free_sim.codec import best_size_base, uint_size
 from broker_free_sim.messages import LINK_COUNTS, Best
@@ -108,6 +108,35 @@ def _take(taking, tick, since, slot_sender, slot_receiver, taken, pub_pose, pub_
         else:
             missed[e] += 1
             handed[e, 0], handed[e, 1], handed[e, 2] = NONE, NONE, NONE
+
+
+@njit(cache=True, parallel=True)
+def _direct_rounds(parallel, tick, live, mask, round_of, g, last, every, inertia, roll, publish, take, inputs):
+    """The rounds after generation g of a step that no robot outside the team takes part
+    in, up to the last round before the step's final one, all in one call: each exchange
+    interval's generations (the one before its round rolling the new bests out), then the
+    round's publication and takes on the in-memory links, as the lockstep schedule's calls
+    do one by one. publish, take: _publish's and _take's arguments after the round's
+    (mask, tick, rounds) and (mask, tick). Returns the generation it stopped after."""
+    while True:
+        nxt = min((g // every + 1) * every, last)
+        if nxt == last:
+            return g
+        for gg in range(g + 1, nxt + 1):
+            w = inertia[gg - 1]
+            for t in range(live.shape[0]):
+                roll[live[t]] = gg == nxt
+            if parallel:  # (no array expression in this function: each would be a parallel loop of its own)
+                for t in prange(live.shape[0]):
+                    robot_generation(live[t], gg, w, True, *inputs)  # moving: gg < last
+            else:
+                for t in range(live.shape[0]):
+                    robot_generation(live[t], gg, w, True, *inputs)
+        for t in range(live.shape[0]):
+            round_of[live[t]] = nxt
+        _publish(mask, tick, round_of, *publish)
+        _take(mask, tick, *take)
+        g = nxt
 
 
 class DirectLinks:
@@ -265,6 +294,8 @@ class CPSOTeam(Team):
         early = stop is None and out.any() and not out.all()
         first, rest = live[out], live[~out]
         g = 0
+        if stop is None and self.trace is None and self.any_direct and not (out.any() or self.hears_outside[live].any()):
+            g = self._in_memory_rounds(tick, live, last, inputs)
         while True:
             nxt = min((g // every + 1) * every, last)
             stopped = False
@@ -285,6 +316,22 @@ class CPSOTeam(Team):
             if final:
                 return {int(r): g for r in live}
             self._take(tick, live, rounds, exchange)
+
+    def _in_memory_rounds(self, tick: int, live, last: int, inputs) -> int:
+        """The step's rounds before its final one in one compiled call (_direct_rounds), when
+        every link of the live robots is in memory and nothing is traced: the same
+        generations, publications and takes as the lockstep loop's calls, none of its Python
+        between two generations. Returns the generation it stopped after."""
+        a, n = self.arrays, len(live)
+        mask = self._mask
+        mask[:] = False
+        mask[live] = True
+        t0 = time.perf_counter()
+        g = _direct_rounds(n > 1 and numba.get_num_threads() > 1, tick, live, mask, self._round_of, 0, last,
+                           self.scenario.swarm.exchange_every, a.inertia, a.roll, self._publish_args(True),
+                           self._take_args(), tuple(inputs))
+        a.compute_s[live] += (time.perf_counter() - t0) / n
+        return g
 
     def _timed_rounds(self, tick: int, live, inputs, exchange) -> dict[int, int]:
         """Robots at their own paces (sync mode): the exchange rounds that fall at one
@@ -322,16 +369,12 @@ class CPSOTeam(Team):
         compiled call; only a best heard through the exchange (or a warm start or final
         best, which the runtime records) is made a message. A final round's trace row goes
         now: nothing is taken at it."""
-        a, links, c = self.arrays, self.links, self.links.counts
+        links = self.links
         mask, round_of = self._mask, self._round_of
         mask[:] = False
         mask[due] = True
         round_of[due] = rounds
-        _publish(mask, tick, round_of, a.robots, self.active, a.seq, a.sent, self.size_base, from_swarms, a.pbest,
-                 a.best, a.pbest_cost, a.pose, links.pub_pose, links.pub_plan, links.pub_cost, links.pub_stamp,
-                 links.pub_seq, links.pub_rollout, self.any_direct, a.best_rollout, self.scenario.mpc.prediction_dt,
-                 links.buf,
-                 links.sender, links.receiver, c["received"], c["bytes"], c["bytes_received"])
+        _publish(mask, tick, round_of, *self._publish_args(from_swarms))
         records = getattr(exchange, "records", True)
         if self.heard_outside[due].any() or records and (rounds[0] == 0 or finals.any()):
             self._record(tick, due, rounds, finals, exchange, records)
@@ -368,9 +411,7 @@ class CPSOTeam(Team):
         mask[which] = True
         round_of[which] = rounds
         if self.any_direct:
-            _take(mask, tick, links.since, links.sender, links.receiver, links.taken, links.pub_pose, links.pub_plan,
-                  links.pub_stamp, links.pub_seq, links.pub_rollout, a.nb_poses, a.nb_plans, a.nb_shifts, a.nb_stamp,
-                  a.nb_rollout, a.nb_fresh, self.shift_of_age, links.counts["missed"], links.handed)
+            _take(mask, tick, *self._take_args())
         handed = links.handed
         for r in which[self.hears_outside[which]].tolist():
             ctrl = self.controllers[r]
@@ -385,6 +426,21 @@ class CPSOTeam(Team):
                         handed[k] = msg.tick, msg.generation, msg.seq
         if self.trace is not None:
             self.trace.rounds(which, rounds, np.zeros(len(which), np.bool_), *self._newest(which), handed, mask)
+
+    def _publish_args(self, from_swarms: bool) -> tuple:
+        """_publish's arguments after a round's (mask, tick, rounds)."""
+        a, links, c = self.arrays, self.links, self.links.counts
+        return (a.robots, self.active, a.seq, a.sent, self.size_base, from_swarms, a.pbest, a.best, a.pbest_cost, a.pose,
+                links.pub_pose, links.pub_plan, links.pub_cost, links.pub_stamp, links.pub_seq, links.pub_rollout,
+                self.any_direct, a.best_rollout, self.scenario.mpc.prediction_dt, links.buf, links.sender,
+                links.receiver, c["received"], c["bytes"], c["bytes_received"])
+
+    def _take_args(self) -> tuple:
+        """_take's arguments after a round's (mask, tick)."""
+        a, links = self.arrays, self.links
+        return (links.since, links.sender, links.receiver, links.taken, links.pub_pose, links.pub_plan, links.pub_stamp,
+                links.pub_seq, links.pub_rollout, a.nb_poses, a.nb_plans, a.nb_shifts, a.nb_stamp, a.nb_rollout,
+                a.nb_fresh, self.shift_of_age, links.counts["missed"], links.handed)
 
     def _newest(self, which: np.ndarray) -> tuple:
         """The newest publication of each robot in `which`, in its order (poses, plans, costs)."""

@@ -16,7 +16,8 @@ share (USS, PSS: summary.json's own_share_mb), messages and bytes per tick, and 
 per role: the topology's (runtime/topology.py) and the TCP connections seen between the
 run's processes. `--out DIR` also writes scale.csv and scale.png (step time and memory
 against N, both runtimes). Each row also gives L, the machine's limit for the team's
-rollout (bench/limit.py, measured in this invocation on every core), and RTF / L.
+rollout (bench/limit.py on every core, the mean of a measure just before and one just after
+the row's run), and RTF / L.
 
 The sync exchange's timeouts are raised (a stall on two loaded cores must not turn into a
 missed particle or a fallback: results stay those of the in-process run); they bound waits,
@@ -217,24 +218,24 @@ def limit(n: int, a) -> float:
 
 def sweep(a) -> list[dict]:
     rows = []
-    limits = {n: limit(n, a) for n in a.robots}
     for graph in a.graphs:
         for n in a.robots:
             for runtime in a.runtimes:
                 for topology in (a.topology if runtime == "distributed" else ["-"]):
                     for k in (per_process_values(a, n) if runtime == "distributed" else [n]):
                         t0 = time.monotonic()
-                        r = apart(spec(a, n, graph, runtime, topology, k))
+                        before = limit(n, a)  # L just before and just after the run: the machine's
+                        r = apart(spec(a, n, graph, runtime, topology, k))  # speed drifts by 10-20 % in
+                        lim = (before + limit(n, a)) / 2  # minutes, and the ratio is what is compared
                         label = runtime if runtime == "inprocess" else f"distributed K={k}"
-                        row = {"runtime": label, "graph": graph, "robots": n, "topology": topology, "L": limits[n],
-                               **r}
+                        row = {"runtime": label, "graph": graph, "robots": n, "topology": topology, "L": lim, **r}
                         if "rtf" in r:
-                            row["rtf_over_L"] = r["rtf"] / limits[n]
+                            row["rtf_over_L"] = r["rtf"] / lim
                         rows.append(row)
                         print(f"  {label} {graph} N={n} {topology}: "
                               + (r["failed"] if "failed" in r else
                                  f"start-up {cell(r['startup_s'])} s, step {r['step_p50_ms']:.1f} ms, "
-                                 f"RTF {r['rtf']:.3g} ({r['rtf'] / limits[n]:.2f} L)")
+                                 f"RTF {r['rtf']:.3g} ({r['rtf'] / lim:.2f} L)")
                               + f" ({time.monotonic() - t0:.0f} s)", flush=True)
     return rows
 

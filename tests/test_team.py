@@ -62,21 +62,48 @@ def test_threads_change_nothing():
 
 
 def test_a_generation_is_one_compiled_call_for_the_team_and_no_robots_python(monkeypatch):
-    """Perfect links, one pace: per tick, G calls of the kernel, each for every robot, and
-    no robot's own round, plan or receive in between (their in-memory links are the team's)."""
+    """Perfect links, one pace, nobody outside: per tick, the rounds before the final one are
+    one compiled call (generations 1 to G - 1 of every robot, their in-memory exchanges
+    included), the last generation one kernel call for every robot, and no robot's own
+    round, plan or receive in between (their in-memory links are the team's)."""
+    import agents.cpso_team as cpso_team
     sc = scenario.load(None, {"duration": 0.3, **SMALL, "robots.count": 6, "graph.kind": "ring",
                               "formation.pattern": "polygon"})
     team = make_team(sc, range(sc.robots))
     assert isinstance(team, CPSOTeam) and team.any_direct
-    calls = []
+    calls, driven = [], []
     for name in ("team_generation", "robot_generations"):
         real = getattr(cpso, name)
         monkeypatch.setattr(cpso, name, lambda which, *rest, _real=real: (calls.append(len(which)), _real(which, *rest)))
+    real_rounds = cpso_team._direct_rounds
+    monkeypatch.setattr(cpso_team, "_direct_rounds",
+                        lambda *a: driven.append((len(a[2]), real_rounds(*a))) or driven[-1][1])
     for method in ("round", "receive", "plan_now"):
         monkeypatch.setattr(CPSOAgent, method, lambda *a, **k: pytest.fail("a robot's own Python between generations"))
     r = InProcessRun(sc, team=team)
     r.run()
-    assert calls == [sc.robots] * (sc.ticks * sc.swarm.generations)
+    assert driven == [(sc.robots, sc.swarm.generations - 1)] * sc.ticks
+    assert calls == [sc.robots] * sc.ticks
+
+
+@pytest.mark.parametrize("name", ["every-3", "bodies"])
+def test_the_rounds_in_one_call_give_the_lockstep_loops_run(name):
+    """The in-memory rounds' one compiled call (CPSOTeam._in_memory_rounds) and the lockstep
+    loop's calls one by one (what a team with a robot heard outside runs) give the same run,
+    bit for bit."""
+    sc = scenario_of(name)
+
+    def run(one_call: bool) -> list:
+        team = make_team(sc, range(sc.robots))
+        if not one_call:
+            team._in_memory_rounds = lambda tick, live, last, inputs: 0  # no rounds run: the loop runs them all
+        r = InProcessRun(sc, team=team)
+        controls = []  # each plan's cost: its neighbours' plans as taken at each round are in it
+        r.bus.subscribe("control/*", lambda c: controls.append((c.robot, c.tick, c.plan.tobytes(), c.cost)))
+        r.run()
+        return [r.log.rows, controls]
+
+    assert run(True) == run(False)
 
 
 def test_a_restarted_robot_in_a_team_starts_cold():
