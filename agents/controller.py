@@ -65,9 +65,10 @@ def create(scenario: Scenario, robot: int) -> "DistributedController":
 
 def load_controller_kernels(scenario: Scenario) -> None:
     """Load (or compile) the kernels robot 0's controller runs, with a tiny swarm of the
-    same types and no team: before an agent joins a run, so that its first control step
-    does not compile for seconds and blow every exchange timeout. numba keeps what it
-    compiles on disk, so later processes only load it."""
+    same types and no team (and a team's, where a process holds several robots): before an
+    agent joins a run, so that its first control step does not compile for seconds and
+    blow every exchange timeout. numba keeps what it compiles on disk, so later processes
+    only load it."""
     from dataclasses import replace  # noqa: PLC0415
 
     table, _, key = CONTROLLERS[scenario.controller].rounds.partition(".")  # its rounds: 2 of them
@@ -78,6 +79,9 @@ def load_controller_kernels(scenario: Scenario) -> None:
     run_steps({0: controller.control_step(State(0, 0, 0.0, np.asarray(sc.initial_poses[0], float)))},
               lambda bests: {0: []})
     controller.report(0)
+    if scenario.network.agents_per_process > 1:  # its processes hold teams: their batched kernels too
+        from agents.team import load_team_kernels  # noqa: PLC0415 -- the team module builds on this one
+        load_team_kernels(scenario)
 
 
 class StepArrays:

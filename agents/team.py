@@ -146,6 +146,48 @@ def make_team(scenario, robots, direct_links: bool | None = None) -> Team:
     return StepsTeam(scenario, robots)  # a robot alone: its generator's rounds cost the least Python
 
 
+class _Unheard:
+    """An exchange that carries nothing: a warm-up's (load_team_kernels)."""
+
+    records = False
+
+    def publish(self, best: Best) -> None:
+        pass
+
+    def take(self, robot: int, stamp) -> list:
+        return []
+
+    def record(self, best: Best) -> None:
+        pass
+
+
+def load_team_kernels(scenario) -> None:
+    """Load (or compile) the batched kernels of a CPSO team (agents/cpso_team.py) before a
+    process of several robots joins a run: its first step would otherwise compile them for
+    seconds, past the plant's control timeout (a fallback, where the in-process run has
+    none). A two-robot team of a tiny swarm, its links in memory and through the exchange,
+    on one thread and on every core. It runs parallel kernels, so never in the launcher's
+    fork server (OpenMP does not survive a fork); a kernel's machine code depends on its
+    arguments' types, not on the scenario's sizes."""
+    import numba  # noqa: PLC0415
+
+    from agents.cpso_agent import CPSOAgent  # noqa: PLC0415
+    from broker_free_sim import scenario as scenario_module  # noqa: PLC0415
+    if not issubclass(implementation(scenario.controller), CPSOAgent):
+        return  # its team runs each robot's own steps: the lone controller's kernels
+    tiny = scenario_module.load(None, {"robots.count": 2, "controller": scenario.controller, "swarm.particles": 4,
+                                       "swarm.generations": 2})
+    before = numba.get_num_threads()
+    try:
+        for threads in sorted({1, numba.config.NUMBA_NUM_THREADS}):
+            use_threads(threads)
+            for direct in (True, False):
+                team = make_team(tiny, [0, 1], direct_links=direct)
+                team.step({j: State(j, 0, 0.0, np.asarray(tiny.initial_poses[j], float)) for j in (0, 1)}, _Unheard())
+    finally:
+        numba.set_num_threads(before)
+
+
 def exchange_rounds(exchange: Exchange) -> Callable[[dict[int, Best]], dict]:
     """run_steps' exchange over an Exchange: publish every best of the round time, then take
     for each one answered."""

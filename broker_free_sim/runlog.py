@@ -10,6 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
+from broker_free_sim import NUMERICS
 from broker_free_sim.completion import completion
 from broker_free_sim.messages import LINK_COUNTS, TIME_SPLIT, TickRecord
 from broker_free_sim.scenario import Scenario
@@ -140,6 +141,7 @@ def summary(log: RunLog, runtime: str, wall_time_s: float, step_times_s, **extra
     simulated = ticks * sc.dt
     out = {
         "scenario": sc.name, "seed": sc.seed, "runtime": runtime, "mode": sc.network.mode,
+        "numerics": NUMERICS,  # which draws and arithmetic made these figures (docs/numerics.md)
         "robots": sc.robots, "ticks": ticks, "duration_s": simulated,
         "particles": sc.swarm.particles,  # `generations`: what the agents ran (below), not the setting
         "wall_time_s": wall_time_s,

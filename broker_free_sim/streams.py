@@ -46,7 +46,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-NUMERICS = 2  # the version of the numerics: which draws and which arithmetic decide a run
+from broker_free_sim import NUMERICS  # noqa: F401 -- the version these streams are part of
 
 SWARM_INIT = 1  # a swarm's uniform particles at the start of a control step: key (seed, robot, tick, 0)
 SWARM_MOVE = 2  # r1, r2 of the move after generation g: key (seed, robot, tick, g)

@@ -8,6 +8,7 @@ has none."""
 from __future__ import annotations
 
 import multiprocessing as mp
+import os
 import re
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from concurrent.futures.process import BrokenProcessPool
@@ -43,15 +44,34 @@ def scheduler_address(text: str) -> str:
     return text
 
 
+def threads_per_run(workers: int) -> int:
+    """A run's share of this machine's cores when `workers` run at once: each run's compiled
+    kernels take that many threads. More threads than cores is ruinous with OpenMP's
+    barriers: two in-process runs of 2 threads each on 2 cores took 8-19 s where one took
+    0.12 s (a short swap run)."""
+    return max(1, (os.cpu_count() or 1) // max(1, workers))
+
+
+def _pool_worker(sweep_pid: int) -> None:
+    """A pool worker's start: it ends when the sweep does (its parent-death signal), even
+    after a SIGKILL of the sweep, and never outlives it (no orphans)."""
+    from runtime.signals import term_with_parent  # noqa: PLC0415
+    term_with_parent()
+    if os.getppid() != sweep_pid:  # the sweep died before the signal was asked for
+        os._exit(1)
+
+
 def on_pool(fn: Callable, jobs: list[Job], workers: int, on_retry=None) -> Iterator[tuple[Hashable, dict]]:
-    """(key, row) of each job as it ends, run in spawned processes, `workers` at a time. A
-    worker that dies breaks the pool: the runs it took with it are retried in a fresh one."""
+    """(key, row) of each job as it ends, run in spawned processes, `workers` at a time,
+    each of which ends with this one. A worker that dies breaks the pool: the runs it took
+    with it are retried in a fresh one."""
     attempts = {job.key: 0 for job in jobs}
     queue, pending, pool = list(jobs), {}, None
     try:
         while queue or pending:
             if queue and pool is None:
-                pool = ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn"))
+                pool = ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn"),
+                                           initializer=_pool_worker, initargs=(os.getpid(),))
             for job in queue:
                 attempts[job.key] += 1
                 pending[pool.submit(fn, *job.args)] = job

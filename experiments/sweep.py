@@ -203,15 +203,18 @@ def scenarios(args, axes, points) -> dict:
 # ---------------------------------------------------------------- one run (in a worker process)
 
 
-def run_point(source: dict, runtime: str, run_dir: str) -> dict:
-    """Run one point into run_dir; its figures, or status 'failed' and the error. Never raises."""
+def run_point(source: dict, runtime: str, run_dir: str, threads: int = 1) -> dict:
+    """Run one point into run_dir; its figures, or status 'failed' and the error. Never raises.
+    threads: an in-process run's share of the cores (the other runs at once have theirs)."""
     t0 = time.perf_counter()
     out = Path(run_dir)
     row = {"status": "ok", "run_dir": run_dir, "error": ""}
     try:
         sc = scenario_mod.from_dict(source)
         if runtime == "inprocess":
+            from agents.team import use_threads
             from runtime.inprocess import run_inprocess
+            use_threads(threads)
             summary = run_inprocess(sc, out, quiet=True, record=None, plots=False)
         else:
             from runtime.launcher import run_distributed
@@ -462,14 +465,16 @@ def sweep(args, axes, points, sources, out: Path, jobs: int, client=None) -> dic
     rows: dict[Point, dict] = {}
     progress = cli.Progress(len(points), label=PROG)
     run_dirs = {pt: str(out / "runs" / pt.name(axes)) for pt in points}
-    work = [dispatch.Job(pt, (sources[pt], args.runtime, run_dirs[pt])) for pt in points]
+    workers = min(jobs, len(points))
+    threads = 1 if client is not None else dispatch.threads_per_run(workers)  # a Dask worker runs tasks side by side
+    work = [dispatch.Job(pt, (sources[pt], args.runtime, run_dirs[pt], threads)) for pt in points]
 
     def retry(pt, row):
         if not progress.enabled:
             print(f"{PROG}: {point_label(axes, pt)} failed ({row['error']}): trying it once more", file=sys.stderr,
                   flush=True)
     finished = (dispatch.on_dask(client, run_point, work, retry) if client is not None
-                else dispatch.on_pool(run_point, work, min(jobs, len(points)), retry))
+                else dispatch.on_pool(run_point, work, workers, retry))
     try:
         with contextlib.closing(finished):
             for pt, row in finished:

@@ -18,6 +18,17 @@ settings.register_profile("thorough", deadline=None, max_examples=1000)
 settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "ci"))
 
 
+def pytest_configure(config):
+    """An xdist worker's in-process runs take its share of the cores, as a sweep's runs do
+    (experiments/dispatch.py threads_per_run): workers x threads beyond the cores spin at
+    OpenMP's barriers. Tests of the threads set their own."""
+    workers = os.environ.get("PYTEST_XDIST_WORKER_COUNT")
+    if workers:
+        from agents.team import use_threads
+        from experiments.dispatch import threads_per_run
+        use_threads(threads_per_run(int(workers)))
+
+
 @pytest.fixture
 def paper():
     return scenario.load(None)

@@ -25,6 +25,7 @@ def test_run_writes_summary_and_one_csv_row_per_tick(tmp_path):
     _, out = run(tmp_path, "a")
     saved = summary(out)
     assert SUMMARY_KEYS <= saved.keys() and saved["runtime"] == "inprocess" and saved["ticks"] == 20
+    assert saved["numerics"] == 2  # the draws and arithmetic that made its figures (docs/numerics.md)
     assert set(saved["tracking_error"]) == {"initial", "max", "mean_last_half", "final"}
     assert set(saved["step_time_ms"]) == {"median", "p95"}
     rows = list(csv.DictReader(open(out / "metrics.csv")))

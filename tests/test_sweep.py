@@ -164,3 +164,42 @@ def test_compare_reads_a_sweep_and_names_a_bad_baseline(tmp_path, capsys):
     assert compare.main([str(tmp_path), "--baseline", "drop=0.9"]) == 2
     assert "no such value of drop" in capsys.readouterr().err
     assert compare.main([str(tmp_path), "--baseline", "delay=0"]) == 2
+
+
+def children_of(pid: int) -> list[int]:
+    try:
+        with open(f"/proc/{pid}/task/{pid}/children") as f:
+            return [int(c) for c in f.read().split()]
+    except OSError:
+        return []
+
+
+def test_the_pool_workers_end_with_a_killed_sweep(tmp_path):
+    """SIGKILL of the sweep (no handler runs) still ends its pool's workers: each asked for its
+    parent-death signal; before, they ran their runs on as orphans. Each worker's run gets its
+    share of the cores (threads_per_run)."""
+    import signal
+    import subprocess
+    import sys
+
+    from experiments.dispatch import threads_per_run
+    from tests.support import kill_all, pid_alive, wait_for
+    assert threads_per_run(1) >= 1 and threads_per_run(10_000) == 1
+    p = subprocess.Popen([sys.executable, "-m", "experiments.sweep", "--seeds", "0", "1", "2", "3", "--duration", "60",
+                          "--jobs", "2", "--out", str(tmp_path / "s")], stdout=subprocess.DEVNULL,
+                         stderr=subprocess.DEVNULL)
+    workers = []
+    try:
+        # the pool's two workers (and multiprocessing's resource tracker, which ends by itself)
+        assert wait_for(lambda: len(children_of(p.pid)) >= 2, 60), "the sweep started no pool"
+        workers = children_of(p.pid)
+        # both in the middle of a run (each streams its metrics.csv)
+        assert wait_for(lambda: len(list((tmp_path / "s" / "runs").glob("*/metrics.csv"))) >= 2, 60)
+        p.send_signal(signal.SIGKILL)
+        p.wait(timeout=10)
+        assert wait_for(lambda: not any(pid_alive(w) for w in workers), 10), "a worker outlived the sweep"
+    finally:
+        if p.poll() is None:
+            p.kill()
+            p.wait()
+        kill_all(workers)

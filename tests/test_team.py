@@ -119,3 +119,21 @@ def test_a_restarted_robot_in_a_team_starts_cold():
     assert seqs[kill - 1] == kill * (SMALL["swarm.generations"] + 1)
     assert seqs[kill:restart] == [seqs[kill - 1]] * (restart - kill)  # it sent nothing while killed
     assert seqs[restart] == SMALL["swarm.generations"] + 1  # its first tick back, numbered from 1
+
+
+def test_an_agent_of_several_robots_loads_its_teams_kernels_before_it_joins():
+    """load_controller_kernels (what an agent process runs before it joins a run) loads the
+    batched team kernels too where a process holds several robots, so that its first step
+    does not compile them past the plant's control timeout; a process of one robot loads
+    only the kernels a lone robot's generator runs too. In a fresh interpreter: what an earlier test compiled is not counted."""
+    import subprocess
+    import sys
+    code = ("import sys; from broker_free_sim import scenario; from agents.controller import load_controller_kernels;"
+            "import agents.cpso_team as t, agents.cpso as c;"
+            "load_controller_kernels(scenario.load(None, {'network.agents_per_process': int(sys.argv[1])}));"
+            "print([len(f.signatures) for f in (t._direct_rounds, t._publish, t._take, c.team_generation,"
+            " c.robot_generations, c.initial_swarms_into)])")
+    loaded = {k: subprocess.run([sys.executable, "-c", code, str(k)], capture_output=True, text=True, check=True,
+                                timeout=300).stdout.split("\n")[-2] for k in (1, 2)}
+    assert loaded[1] == "[0, 0, 0, 0, 1, 1]"
+    assert loaded[2] == ("[1, 1, 1, 1, 1, 1]" if numba.config.NUMBA_NUM_THREADS > 1 else "[1, 1, 1, 0, 1, 1]")
